@@ -46,10 +46,29 @@ def _add_world_stats(sub) -> None:
     p.set_defaults(run=_world_stats)
 
 
+PERF_BENCHMARKS = ("metrics", "tracker")
+
+
+def _perf(args) -> None:
+    import importlib
+
+    bench = importlib.import_module(f"v4c_env.perf.{args.benchmark}")
+    result = bench.run()
+    print(_dump_json(result) if args.json else bench.format_table(result))
+
+
+def _add_perf(sub) -> None:
+    p = sub.add_parser("perf", help="speed benchmarks against the reference implementations")
+    p.add_argument("benchmark", choices=PERF_BENCHMARKS)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(run=_perf)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="v4c", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_world_stats(sub)
+    _add_perf(sub)
     return parser
 
 
