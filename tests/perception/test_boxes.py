@@ -1,0 +1,203 @@
+"""Box geometry against shapely polygons (to 1e-6), including touching, nested and degenerate boxes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from shapely.geometry import Polygon
+
+from v4c_env.perception.boxes import (
+    bev_intersection_area,
+    bev_iou,
+    box_corners_bev,
+    iou_3d,
+    overlapping_pairs,
+    paired_bev_intersection_area,
+    paired_iou_3d,
+)
+
+TOL = 1e-6
+SETTINGS = settings(max_examples=150, deadline=None)
+
+coord = st.floats(-20.0, 20.0, allow_nan=False)
+size = st.floats(0.05, 12.0, allow_nan=False)
+yaw = st.floats(-math.pi, math.pi, allow_nan=False)
+offset = st.sampled_from([0.0, 4321.5, -12000.25])  # city frames sit far from the origin
+
+
+@st.composite
+def boxes(draw, min_size=size):
+    return np.array(
+        [draw(coord), draw(coord), draw(st.floats(-3, 3)), draw(min_size), draw(min_size),
+         draw(st.floats(0.05, 5)), draw(yaw)]
+    )
+
+
+def shapely_area(a: np.ndarray, b: np.ndarray) -> float:
+    pa = Polygon(box_corners_bev(a))
+    pb = Polygon(box_corners_bev(b))
+    if pa.area == 0 or pb.area == 0:
+        return 0.0
+    return pa.intersection(pb).area
+
+
+def shapely_iou_3d(a: np.ndarray, b: np.ndarray) -> float:
+    inter_h = max(0.0, min(a[2] + a[5] / 2, b[2] + b[5] / 2) - max(a[2] - a[5] / 2, b[2] - b[5] / 2))
+    inter = shapely_area(a, b) * inter_h
+    union = a[3] * a[4] * a[5] + b[3] * b[4] * b[5] - inter
+    return inter / union if union > 0 else 0.0
+
+
+def shifted(box: np.ndarray, dx: float) -> np.ndarray:
+    out = box.copy()
+    out[:2] += dx
+    return out
+
+
+@SETTINGS
+@given(boxes(), boxes(), offset)
+def test_random_pairs_match_shapely(a, b, off):
+    a, b = shifted(a, off), shifted(b, off)
+    area = bev_intersection_area(a[None], b[None])[0, 0]
+    assert area == pytest.approx(shapely_area(a, b), abs=TOL)
+    assert iou_3d(a[None], b[None])[0, 0] == pytest.approx(shapely_iou_3d(a, b), abs=TOL)
+    pa = a[3] * a[4]
+    pb = b[3] * b[4]
+    assert bev_iou(a[None], b[None])[0, 0] == pytest.approx(
+        shapely_area(a, b) / (pa + pb - shapely_area(a, b)), abs=TOL
+    )
+
+
+@SETTINGS
+@given(boxes(), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), yaw, offset)
+def test_near_pairs_match_shapely(a, fx, fy, dyaw, off):
+    # Overlap is the interesting regime: put b's centre within a's footprint scale.
+    b = a.copy()
+    b[0] += fx * a[3]
+    b[1] += fy * a[4]
+    b[6] = dyaw
+    b[3], b[4] = a[4] * 1.3, a[3] * 0.7
+    a, b = shifted(a, off), shifted(b, off)
+    assert bev_intersection_area(a[None], b[None])[0, 0] == pytest.approx(shapely_area(a, b), abs=TOL)
+    assert iou_3d(a[None], b[None])[0, 0] == pytest.approx(shapely_iou_3d(a, b), abs=TOL)
+
+
+@SETTINGS
+@given(boxes(), st.sampled_from([0, 1, 2, 3]), st.floats(0.0, 1.0), offset)
+def test_touching_boxes(a, side, slide, off):
+    # b is a copy of a moved by exactly one length or width along a's axes (edge to edge), and
+    # slid along the shared edge: the footprints touch, the intersection area is 0.
+    c, s = math.cos(a[6]), math.sin(a[6])
+    axis = np.array([c, s]) if side < 2 else np.array([-s, c])
+    along = np.array([-s, c]) if side < 2 else np.array([c, s])
+    step = a[3] if side < 2 else a[4]
+    sign = 1 if side % 2 == 0 else -1
+    b = a.copy()
+    b[:2] += sign * step * axis + slide * (a[4] if side < 2 else a[3]) * along
+    a, b = shifted(a, off), shifted(b, off)
+    area = bev_intersection_area(a[None], b[None])[0, 0]
+    assert area == pytest.approx(shapely_area(a, b), abs=TOL)
+    assert area == pytest.approx(0.0, abs=TOL)
+
+
+@SETTINGS
+@given(boxes(), st.floats(0.0, 1.0), st.floats(0.0, 1.0), yaw, offset)
+def test_nested_boxes(outer, shrink_l, shrink_w, inner_yaw, off):
+    # A rotated inner box whose circumcircle fits in the outer box's incircle lies inside it.
+    inradius = 0.5 * min(outer[3], outer[4])
+    inner = outer.copy()
+    inner[3] = shrink_l * inradius * math.sqrt(2)
+    inner[4] = shrink_w * inradius * math.sqrt(2)
+    inner[6] = inner_yaw
+    outer, inner = shifted(outer, off), shifted(inner, off)
+    area = bev_intersection_area(outer[None], inner[None])[0, 0]
+    assert area == pytest.approx(inner[3] * inner[4], abs=TOL)
+    assert area == pytest.approx(shapely_area(outer, inner), abs=TOL)
+    assert bev_iou(outer[None], inner[None])[0, 0] == pytest.approx(
+        inner[3] * inner[4] / (outer[3] * outer[4]), abs=TOL
+    )
+
+
+@SETTINGS
+@given(boxes(), offset, st.sampled_from([0.0, math.pi / 2, math.pi, -math.pi]))
+def test_identical_and_symmetric_boxes(a, off, turn):
+    # The same footprint described with a heading turned by 90/180 degrees (l and w swapped).
+    a = shifted(a, off)
+    b = a.copy()
+    b[6] += turn
+    if turn in (math.pi / 2,):
+        b[3], b[4] = a[4], a[3]
+    assert bev_iou(a[None], b[None])[0, 0] == pytest.approx(1.0, abs=TOL)
+    assert iou_3d(a[None], b[None])[0, 0] == pytest.approx(1.0, abs=TOL)
+
+
+@SETTINGS
+@given(boxes(min_size=st.sampled_from([0.0, 0.0, 2.0])), boxes(), offset)
+def test_degenerate_boxes_have_zero_iou(a, b, off):
+    a[3] = 0.0 if a[3] != 0 and a[4] != 0 else a[3]
+    a, b = shifted(a, off), shifted(b, off)
+    assert bev_intersection_area(a[None], b[None])[0, 0] == pytest.approx(0.0, abs=TOL)
+    assert bev_iou(a[None], b[None])[0, 0] == 0.0
+    assert iou_3d(a[None], a[None])[0, 0] == 0.0  # empty union: 0, not NaN
+    flat = b.copy()
+    flat[5] = 0.0
+    assert iou_3d(flat[None], b[None])[0, 0] == 0.0
+
+
+def test_matrix_matches_pairs_and_prefilter_is_complete():
+    rng = np.random.default_rng(0)
+    n, m = 60, 45
+    a = np.column_stack([rng.uniform(-15, 15, (n, 2)), rng.uniform(-1, 1, n), rng.uniform(0.3, 6, (n, 2)),
+                         rng.uniform(0.5, 3, n), rng.uniform(-np.pi, np.pi, n)])
+    b = np.column_stack([rng.uniform(-15, 15, (m, 2)), rng.uniform(-1, 1, m), rng.uniform(0.3, 6, (m, 2)),
+                         rng.uniform(0.5, 3, m), rng.uniform(-np.pi, np.pi, m)])
+    full = iou_3d(a, b)
+    ia, ib = np.meshgrid(np.arange(n), np.arange(m), indexing="ij")
+    dense = paired_iou_3d(a[ia.ravel()], b[ib.ravel()]).reshape(n, m)
+    np.testing.assert_allclose(full, dense, atol=1e-12)
+    area = bev_intersection_area(a, b)
+    expected = np.array([[shapely_area(x, y) for y in b] for x in a])
+    np.testing.assert_allclose(area, expected, atol=TOL)
+    pa, pb = overlapping_pairs(a, b)
+    near = np.zeros((n, m), bool)
+    near[pa, pb] = True
+    assert not (area > 0)[~near].any()
+    groups_a = rng.integers(0, 3, n)
+    groups_b = rng.integers(0, 3, m)
+    ga, gb = overlapping_pairs(a, b, groups_a, groups_b)
+    assert (groups_a[ga] == groups_b[gb]).all()
+    assert set(zip(ga, gb)) == {p for p in zip(pa, pb) if groups_a[p[0]] == groups_b[p[1]]}
+    np.testing.assert_allclose(paired_bev_intersection_area(a[:10], b[:10]), np.diag(area[:10, :10]), atol=1e-12)
+
+
+def test_empty_and_thousands_of_boxes():
+    assert iou_3d(np.zeros((0, 7)), np.zeros((5, 7))).shape == (0, 5)
+    assert bev_iou(np.zeros((3, 7)), np.zeros((0, 7))).shape == (3, 0)
+    rng = np.random.default_rng(1)
+    n = 3000
+    a = np.column_stack([rng.uniform(-100, 100, (n, 2)), np.zeros(n), rng.uniform(0.5, 5, (n, 2)),
+                         np.full(n, 1.5), rng.uniform(-np.pi, np.pi, n)])
+    out = iou_3d(a, a)
+    np.testing.assert_allclose(np.diag(out), 1.0, atol=TOL)
+    assert (out >= 0).all() and (out <= 1 + 1e-12).all()
+    np.testing.assert_allclose(out, out.T, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "bad, field",
+    [
+        (np.zeros((2, 6)), "boxes_a"),
+        (np.array([[0, 0, 0, 1, 1, 1, np.nan]]), "boxes_a"),
+        (np.array([[0, 0, 0, np.inf, 1, 1, 0]]), "boxes_a"),
+        (np.array([[0, 0, 0, 1, -1, 1, 0]]), "boxes_a"),
+    ],
+)
+def test_bad_boxes_raise(bad, field):
+    with pytest.raises(ValueError, match=field):
+        iou_3d(bad, np.zeros((1, 7)))
+    with pytest.raises(ValueError, match="differ in shape"):
+        paired_iou_3d(np.zeros((2, 7)), np.zeros((3, 7)))
