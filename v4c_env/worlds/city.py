@@ -1,0 +1,318 @@
+"""A procedural city: a grid road network with multi-lane roads, signalised intersections with turn
+lanes, crosswalks, curbside parking, sidewalks around building blocks, and its AV2-style vector map.
+
+Right-hand traffic. The city is the static half of the synthetic world; `synthetic.py` populates and
+animates it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from v4c_env.scene import LANE_TYPES, MARK_TYPES, Polylines, SceneMap
+
+LANE_WIDTH_M = 3.5
+PARKING_WIDTH_M = 2.4
+SIDEWALK_WIDTH_M = 3.5
+CROSSWALK_WIDTH_M = 3.0
+SAMPLE_M = 1.0  # spacing of the lane points used by the simulation
+
+
+@dataclass
+class Lane:
+    """One directed lane: a road lane between two intersections, or a connector inside one.
+
+    points: (P, 2) float64 at about SAMPLE_M spacing, in driving order.
+    """
+
+    points: np.ndarray
+    is_intersection: bool
+    road: int = -1  # road index for road lanes, -1 for connectors
+    index: int = 0  # 0 = innermost (next to the centre line)
+    node_end: int = -1  # the intersection the lane enters (road lanes)
+    axis: int = 0  # 0 = travels along x, 1 = along y (road lanes; the signal phase it obeys)
+    successors: list[int] = field(default_factory=list)
+    left: int = -1
+    right: int = -1
+    left_mark: str = "NONE"
+    right_mark: str = "NONE"
+
+
+@dataclass
+class Road:
+    node_a: int
+    node_b: int
+    axis: int
+    lanes_per_direction: int
+    parking: tuple[bool, bool]  # curbside parking on the right of a->b, right of b->a
+    half_width: float  # centre line to the outer edge of the parking lane / traffic lanes
+
+
+@dataclass
+class City:
+    nodes: np.ndarray  # (num_nodes, 2)
+    node_radius: np.ndarray  # (num_nodes,) half size of the intersection box
+    roads: list[Road]
+    lanes: list[Lane]
+    crosswalks: list[np.ndarray]  # (5, 2) closed polygons
+    crosswalk_node: list[int]
+    crosswalk_axis: list[int]  # axis of the road the crosswalk crosses
+    sidewalk_loops: list[np.ndarray]  # (P, 2) closed loops around blocks
+    buildings: np.ndarray  # (num_buildings, 4) xmin, ymin, xmax, ymax
+    parking_spots: np.ndarray  # (num_spots, 3) x, y, heading
+    drivable: list[np.ndarray]
+
+    def scene_map(self) -> SceneMap:
+        """The AV2-style vector map: lanes cut into segments of about 20 m, as AV2 maps are."""
+        centres, lefts, rights, inter, succ_lists, l_mark, r_mark = [], [], [], [], [], [], []
+        first_segment, last_segment = {}, {}
+        pieces_of = {}
+        for li, lane in enumerate(self.lanes):
+            n_pieces = max(1, int(round(_length(lane.points) / 20.0)))
+            cuts = np.linspace(0, len(lane.points) - 1, n_pieces + 1).round().astype(int)
+            ids = []
+            for a, b in zip(cuts[:-1], cuts[1:]):
+                piece = _resample(lane.points[a : b + 1], 10)
+                normal = _left_normals(piece) * (LANE_WIDTH_M / 2)
+                ids.append(len(centres))
+                centres.append(piece)
+                lefts.append(piece + normal)
+                rights.append(piece - normal)
+                inter.append(lane.is_intersection)
+                l_mark.append(MARK_TYPES.index(lane.left_mark))
+                r_mark.append(MARK_TYPES.index(lane.right_mark))
+                succ_lists.append([])
+            for x, y in zip(ids[:-1], ids[1:]):
+                succ_lists[x].append(y)
+            first_segment[li], last_segment[li] = ids[0], ids[-1]
+            pieces_of[li] = ids
+        for li, lane in enumerate(self.lanes):
+            succ_lists[last_segment[li]].extend(first_segment[s] for s in lane.successors)
+        n = len(centres)
+        width = max((len(s) for s in succ_lists), default=1)
+        successors = np.full((n, max(width, 1)), -1, dtype=np.int32)
+        for i, s in enumerate(succ_lists):
+            successors[i, : len(s)] = s
+        left = np.full(n, -1, dtype=np.int32)
+        right = np.full(n, -1, dtype=np.int32)
+        for li, lane in enumerate(self.lanes):
+            for side, arr in ((lane.left, left), (lane.right, right)):
+                if side >= 0 and len(pieces_of[side]) == len(pieces_of[li]):
+                    arr[pieces_of[li]] = pieces_of[side]
+        return SceneMap(
+            lanes=Polylines.from_list(centres, [LANE_TYPES.index("VEHICLE")] * n),
+            lane_left_boundaries=Polylines.from_list(lefts, l_mark),
+            lane_right_boundaries=Polylines.from_list(rights, r_mark),
+            lane_is_intersection=np.array(inter, dtype=bool),
+            lane_successors=successors,
+            lane_left_neighbor=left,
+            lane_right_neighbor=right,
+            crosswalks=Polylines.from_list(self.crosswalks),
+            drivable_areas=Polylines.from_list(self.drivable),
+            sidewalks=Polylines.from_list(self.sidewalk_loops),
+        )
+
+
+def _length(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+
+
+def _resample(points: np.ndarray, num: int) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    target = np.linspace(0, s[-1], num)
+    return np.stack([np.interp(target, s, points[:, k]) for k in range(2)], axis=1)
+
+
+def resample_by_spacing(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Points along the polyline every `spacing` metres (the last point kept; at least two points)."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    points, seg = points[keep], seg[seg > 1e-9]
+    if len(points) < 2:
+        return np.repeat(points[:1], 2, axis=0)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    target = np.arange(0.0, s[-1], spacing)
+    if s[-1] - target[-1] > 1e-6:
+        target = np.append(target, s[-1])
+    return np.stack([np.interp(target, s, points[:, k]) for k in range(2)], axis=1)
+
+
+def _left_normals(points: np.ndarray) -> np.ndarray:
+    tangent = np.gradient(points, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+    return np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+
+
+def _bezier(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(p1 - p0) + np.linalg.norm(p2 - p1)
+    t = np.linspace(0, 1, max(3, int(length / SAMPLE_M) + 1))[:, None]
+    return (1 - t) ** 2 * p0 + 2 * (1 - t) * t * p1 + t**2 * p2
+
+
+def _line(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    n = max(2, int(np.linalg.norm(b - a) / SAMPLE_M) + 1)
+    return np.linspace(a, b, n)
+
+
+def build_city(
+    rng: np.random.Generator,
+    grid: tuple[int, int],
+    block_m: tuple[float, float],
+    two_lane_share: float,
+    parking_share: float,
+) -> City:
+    """A grid city of `grid` intersections with block edges drawn uniformly in `block_m`."""
+    nx, ny = grid
+    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(*block_m, size=nx - 1))])
+    ys = np.concatenate([[0.0], np.cumsum(rng.uniform(*block_m, size=ny - 1))])
+    node_id = lambda i, j: i * ny + j  # noqa: E731
+    nodes = np.array([[x, y] for x in xs for y in ys])
+
+    # Whole streets share their lane count, as arterials and side streets do.
+    street_lanes_x = [2 if rng.random() < two_lane_share else 1 for _ in range(ny)]
+    street_lanes_y = [2 if rng.random() < two_lane_share else 1 for _ in range(nx)]
+    roads: list[Road] = []
+    for j in range(ny):
+        for i in range(nx - 1):
+            roads.append(_road(rng, node_id(i, j), node_id(i + 1, j), 0, street_lanes_x[j], parking_share))
+    for i in range(nx):
+        for j in range(ny - 1):
+            roads.append(_road(rng, node_id(i, j), node_id(i, j + 1), 1, street_lanes_y[i], parking_share))
+
+    node_radius = np.full(len(nodes), 4.0)
+    for road in roads:
+        for node in (road.node_a, road.node_b):
+            node_radius[node] = max(node_radius[node], road.half_width + 1.5)
+
+    lanes: list[Lane] = []
+    into_node: dict[int, list[tuple[int, np.ndarray]]] = {k: [] for k in range(len(nodes))}
+    out_of_node: dict[int, list[tuple[int, np.ndarray]]] = {k: [] for k in range(len(nodes))}
+    for r, road in enumerate(roads):
+        for start, end in ((road.node_a, road.node_b), (road.node_b, road.node_a)):
+            a, b = nodes[start], nodes[end]
+            d = (b - a) / np.linalg.norm(b - a)
+            left = np.array([-d[1], d[0]])
+            ids = []
+            for k in range(road.lanes_per_direction):
+                offset = -left * (k + 0.5) * LANE_WIDTH_M
+                p0 = a + d * node_radius[start] + offset
+                p1 = b - d * node_radius[end] + offset
+                outer = k == road.lanes_per_direction - 1
+                lanes.append(
+                    Lane(
+                        _line(p0, p1), False, r, k, end, road.axis,
+                        left_mark="DOUBLE_SOLID_YELLOW" if k == 0 else "DASHED_WHITE",
+                        right_mark="SOLID_WHITE" if outer else "DASHED_WHITE",
+                    )
+                )  # fmt: skip
+                ids.append(len(lanes) - 1)
+                into_node[end].append((len(lanes) - 1, d))
+                out_of_node[start].append((len(lanes) - 1, d))
+            for k in range(len(ids) - 1):
+                lanes[ids[k]].right = ids[k + 1]
+                lanes[ids[k + 1]].left = ids[k]
+
+    # Connectors: straight lane k -> lane k, right turns from the outer lane, left from the inner;
+    # a lane that would dead-end (at a city corner) may turn from any lane into the matching one.
+    for node in range(len(nodes)):
+        for lane_in, d_in in into_node[node]:
+            src = lanes[lane_in]
+            n_in = roads[src.road].lanes_per_direction
+            ruled, fallback = [], []
+            for lane_out, d_out in out_of_node[node]:
+                dst = lanes[lane_out]
+                if dst.road == src.road:
+                    continue  # no U-turns
+                n_out = roads[dst.road].lanes_per_direction
+                cross = d_in[0] * d_out[1] - d_in[1] * d_out[0]
+                straight = abs(cross) < 0.5
+                if dst.index == min(src.index, n_out - 1):
+                    fallback.append((lane_out, d_out, straight))
+                if straight and dst.index != min(src.index, n_out - 1):
+                    continue
+                if not straight and cross < 0 and (src.index != n_in - 1 or dst.index != n_out - 1):
+                    continue
+                if not straight and cross > 0 and (src.index != 0 or dst.index != 0):
+                    continue
+                ruled.append((lane_out, d_out, straight))
+            for lane_out, d_out, straight in ruled or fallback:
+                p0, p2 = src.points[-1], lanes[lane_out].points[0]
+                if straight:
+                    points = _line(p0, p2)
+                else:
+                    # Corner of the turn: where the incoming and outgoing lane lines meet.
+                    t = np.linalg.solve(np.stack([d_in, -d_out], axis=1), p2 - p0)[0]
+                    points = _bezier(p0, p0 + d_in * t, p2)
+                lanes.append(Lane(points, True, successors=[lane_out]))
+                src.successors.append(len(lanes) - 1)
+
+    crosswalks, cw_node, cw_axis, drivable = [], [], [], []
+    for road in roads:
+        a, b = nodes[road.node_a], nodes[road.node_b]
+        d = (b - a) / np.linalg.norm(b - a)
+        left = np.array([-d[1], d[0]])
+        hw = road.half_width
+        for node, sign in ((road.node_a, 1.0), (road.node_b, -1.0)):
+            c = nodes[node] + sign * d * (node_radius[node] - CROSSWALK_WIDTH_M - 0.5)
+            e = c + sign * d * CROSSWALK_WIDTH_M
+            crosswalks.append(np.array([c + left * hw, e + left * hw, e - left * hw, c - left * hw, c + left * hw]))
+            cw_node.append(node)
+            cw_axis.append(road.axis)
+        p0, p1 = a + d * node_radius[road.node_a], b - d * node_radius[road.node_b]
+        drivable.append(np.array([p0 + left * hw, p1 + left * hw, p1 - left * hw, p0 - left * hw, p0 + left * hw]))
+    for node, centre in enumerate(nodes):
+        r = node_radius[node]
+        drivable.append(centre + r * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]]))
+
+    # Blocks between streets: a sidewalk loop and a building inside; the outer ring is built up too.
+    road_hw_x = {j: max(rd.half_width for rd in roads if rd.axis == 0 and nodes[rd.node_a][1] == ys[j]) for j in range(ny)}
+    road_hw_y = {i: max(rd.half_width for rd in roads if rd.axis == 1 and nodes[rd.node_a][0] == xs[i]) for i in range(nx)}
+    loops, buildings = [], []
+    for i in range(nx - 1):
+        for j in range(ny - 1):
+            x0 = xs[i] + road_hw_y[i] + SIDEWALK_WIDTH_M / 2
+            x1 = xs[i + 1] - road_hw_y[i + 1] - SIDEWALK_WIDTH_M / 2
+            y0 = ys[j] + road_hw_x[j] + SIDEWALK_WIDTH_M / 2
+            y1 = ys[j + 1] - road_hw_x[j + 1] - SIDEWALK_WIDTH_M / 2
+            corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]])
+            loops.append(resample_by_spacing(corners, SAMPLE_M))
+            inset = SIDEWALK_WIDTH_M / 2 + 1.0
+            buildings.append([x0 + inset, y0 + inset, x1 - inset, y1 - inset])
+
+    spots = []
+    for road in roads:
+        a, b = nodes[road.node_a], nodes[road.node_b]
+        for (start, end), has in zip(((a, b), (b, a)), road.parking):
+            if not has:
+                continue
+            d = (end - start) / np.linalg.norm(end - start)
+            left = np.array([-d[1], d[0]])
+            lateral = road.half_width - PARKING_WIDTH_M / 2
+            length = np.linalg.norm(end - start)
+            margin = 6.0 + max(node_radius[road.node_a], node_radius[road.node_b])
+            for s in np.arange(margin, length - margin, 6.0):
+                p = start + d * s - left * lateral
+                spots.append([p[0], p[1], np.arctan2(d[1], d[0])])
+
+    return City(
+        nodes=nodes,
+        node_radius=node_radius,
+        roads=roads,
+        lanes=lanes,
+        crosswalks=crosswalks,
+        crosswalk_node=cw_node,
+        crosswalk_axis=cw_axis,
+        sidewalk_loops=loops,
+        buildings=np.array(buildings),
+        parking_spots=np.array(spots).reshape(-1, 3),
+        drivable=drivable,
+    )
+
+
+def _road(rng, a: int, b: int, axis: int, lanes: int, parking_share: float) -> Road:
+    parking = (bool(rng.random() < parking_share), bool(rng.random() < parking_share))
+    half_width = lanes * LANE_WIDTH_M + (PARKING_WIDTH_M if any(parking) else 0.0)
+    return Road(a, b, axis, lanes, parking, half_width)
