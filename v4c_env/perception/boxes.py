@@ -26,8 +26,9 @@ _INSIDE_EPS = 1e-9
 _PARALLEL_EPS = 1e-12
 # Pairs per kernel call: bounds the (chunk, 24, 2) temporaries to a few tens of megabytes.
 _PAIR_CHUNK = 65536
-# Entries of the (rows, M) distance matrix computed at once by `overlapping_pairs`.
-_PREFILTER_CHUNK = 1 << 20
+# Up to this many N x M entries the candidate search is one dense distance matrix; above, a sort
+# along x (fewer numpy calls per candidate, and memory linear in the candidates).
+_DENSE_PAIRS = 2048
 
 
 def _as_boxes(name: str, boxes) -> np.ndarray:
@@ -63,68 +64,87 @@ def box_corners_bev(boxes: np.ndarray) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def _inside(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """(P, K) bool: points (P, K, 2) inside (or on the boundary of) the BEV rectangles (P, 7)."""
-    c = np.cos(boxes[:, 6, None])
-    s = np.sin(boxes[:, 6, None])
-    dx = points[..., 0] - boxes[:, 0, None]
-    dy = points[..., 1] - boxes[:, 1, None]
-    along = dx * c + dy * s
-    across = dy * c - dx * s
-    return (np.abs(along) <= 0.5 * boxes[:, 3, None] + _INSIDE_EPS) & (
-        np.abs(across) <= 0.5 * boxes[:, 4, None] + _INSIDE_EPS
-    )
+# Corner signs along the half-length (u) and half-width (v) axes, counter-clockwise from front-left,
+# and the edge vectors corner[i] -> corner[i + 1] in the same axes.
+_SX = np.array([1.0, -1.0, -1.0, 1.0])
+_SY = np.array([1.0, 1.0, -1.0, -1.0])
+_RU = np.array([-2.0, 0.0, 2.0, 0.0])
+_RV = np.array([0.0, -2.0, 0.0, 2.0])
+_NEXT = np.r_[1:24, 0]  # successor of each of the 24 candidate vertices, cyclically
 
 
 def _pair_intersection_kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(P,) BEV intersection areas of aligned pairs of (P, 7) boxes, unchecked."""
-    if a.shape[0] == 0:
+    """(P,) BEV intersection areas of aligned pairs of (P, 7) boxes, unchecked.
+
+    Both boxes of a pair are processed as one (2, P) stack, and x and y are kept in separate
+    arrays: the tracker calls this with ~100 pairs a sweep, where the number of numpy calls, not
+    their size, sets the cost.
+    """
+    p = a.shape[0]
+    if p == 0:
         return np.zeros(0)
-    # Work relative to a's centre: city coordinates reach 1e4 m, where corner rounding would
-    # otherwise dominate the tolerance of the inside test.
-    origin = a[:, :2].copy()
-    a = a.copy()
-    b = b.copy()
-    a[:, :2] = 0.0
-    b[:, :2] -= origin
-    ca = box_corners_bev(a)  # (P, 4, 2)
-    cb = box_corners_bev(b)
+    ab = np.stack([a, b])  # (2, P, 7)
+    c = np.cos(ab[..., 6])
+    s = np.sin(ab[..., 6])
+    hl = 0.5 * ab[..., 3]
+    hw = 0.5 * ab[..., 4]
+    ux, uy, vx, vy = (c * hl)[..., None], (s * hl)[..., None], (-s * hw)[..., None], (c * hw)[..., None]
+    # Centres relative to a's: city coordinates reach 1e4 m, where corner rounding would otherwise
+    # dominate the tolerance of the inside test.
+    cx = np.zeros((2, p, 1))
+    cy = np.zeros((2, p, 1))
+    cx[1, :, 0] = b[:, 0] - a[:, 0]
+    cy[1, :, 0] = b[:, 1] - a[:, 1]
+    X = cx + ux * _SX + vx * _SY  # (2, P, 4) corners
+    Y = cy + uy * _SX + vy * _SY
 
-    a_in_b = _inside(ca, b)
-    b_in_a = _inside(cb, a)
+    # Corners of each box in the other's frame (index [::-1] swaps a and b).
+    relx = X - cx[::-1]
+    rely = Y - cy[::-1]
+    co = c[::-1, :, None]
+    so = s[::-1, :, None]
+    inside = (np.abs(relx * co + rely * so) <= hl[::-1, :, None] + _INSIDE_EPS) & (
+        np.abs(rely * co - relx * so) <= hw[::-1, :, None] + _INSIDE_EPS
+    )
 
-    # Edge i of a runs p_i -> p_i + r_i, edge j of b runs q_j -> q_j + s_j; they cross at
-    # p + t r with t, u in [0, 1].
-    p = ca[:, :, None, :]
-    r = (np.roll(ca, -1, axis=1) - ca)[:, :, None, :]
-    q = cb[:, None, :, :]
-    s = (np.roll(cb, -1, axis=1) - cb)[:, None, :, :]
-    denom = _cross(r, s)  # (P, 4, 4)
-    qp = q - p
+    # Edge i of a runs p_i -> p_i + r_i, edge j of b runs q_j -> q_j + s_j; they cross at p + t r
+    # with t, u in [0, 1]. Axes: (P, edge of a, edge of b).
+    RX = ux * _RU + vx * _RV
+    RY = uy * _RU + vy * _RV
+    rx, ry = RX[0][:, :, None], RY[0][:, :, None]
+    sx, sy = RX[1][:, None, :], RY[1][:, None, :]
+    qpx = X[1][:, None, :] - X[0][:, :, None]
+    qpy = Y[1][:, None, :] - Y[0][:, :, None]
+    denom = rx * sy - ry * sx
+    # Parallel edges share only points that are corners, which the inside test collects.
     parallel = np.abs(denom) <= _PARALLEL_EPS
-    safe = np.where(parallel, 1.0, denom)
-    t = _cross(qp, s) / safe
-    u = _cross(qp, r) / safe
+    denom[parallel] = 1.0
+    t = (qpx * sy - qpy * sx) / denom
+    u = (qpx * ry - qpy * rx) / denom
     crossing = ~parallel & (t >= 0.0) & (t <= 1.0) & (u >= 0.0) & (u <= 1.0)
-    crossings = (p + t[..., None] * r).reshape(-1, 16, 2)
+    px = X[0][:, :, None] + t * rx
+    py = Y[0][:, :, None] + t * ry
 
-    points = np.concatenate([ca, cb, crossings], axis=1)  # (P, 24, 2)
-    mask = np.concatenate([a_in_b, b_in_a, crossing.reshape(-1, 16)], axis=1)
+    PX = np.concatenate([X[0], X[1], px.reshape(p, 16)], axis=1)  # (P, 24)
+    PY = np.concatenate([Y[0], Y[1], py.reshape(p, 16)], axis=1)
+    mask = np.concatenate([inside[0], inside[1], crossing.reshape(p, 16)], axis=1)
     count = mask.sum(axis=1)
-    centre = (points * mask[..., None]).sum(axis=1) / np.maximum(count, 1)[:, None]
-    rel = points - centre[:, None, :]
-    angle = np.where(mask, np.arctan2(rel[..., 1], rel[..., 0]), np.inf)
-    order = np.argsort(angle, axis=1, kind="stable")
-    rel = np.take_along_axis(rel, order[..., None], axis=1)
-    ordered_mask = np.take_along_axis(mask, order, axis=1)
+    inv = 1.0 / np.maximum(count, 1)
+    PX -= (np.where(mask, PX, 0.0).sum(axis=1) * inv)[:, None]
+    PY -= (np.where(mask, PY, 0.0).sum(axis=1) * inv)[:, None]
+    # The intersection is convex and contains the mean of its vertices: angle order is polygon order.
+    angle = np.arctan2(PY, PX)
+    angle[~mask] = np.inf
+    order = np.argsort(angle, axis=1)
+    rows = np.arange(p)[:, None]
+    PX = PX[rows, order]
+    PY = PY[rows, order]
+    ordered = mask[rows, order]
     # Absent points repeat the first vertex: their shoelace terms vanish and the last real vertex
     # still closes onto the first.
-    rel = np.where(ordered_mask[..., None], rel, rel[:, :1, :])
-    area = 0.5 * np.abs(_cross(rel, np.roll(rel, -1, axis=1)).sum(axis=1))
+    PX = np.where(ordered, PX, PX[:, :1])
+    PY = np.where(ordered, PY, PY[:, :1])
+    area = 0.5 * np.abs((PX * PY[:, _NEXT] - PY * PX[:, _NEXT]).sum(axis=1))
     # The intersection lies in both footprints; the bound makes a degenerate box's exactly 0 and
     # keeps the IoU of identical boxes at most 1 despite rounding.
     area = np.minimum(area, np.minimum(a[:, 3] * a[:, 4], b[:, 3] * b[:, 4]))
@@ -182,20 +202,58 @@ def _overlapping_pairs(
     # IoU is 0 anyway, from being dropped by rounding.
     radius_a = 0.5 * np.hypot(a[:, 3], a[:, 4]) + _INSIDE_EPS
     radius_b = 0.5 * np.hypot(b[:, 3], b[:, 4]) + _INSIDE_EPS
-    rows = max(1, _PREFILTER_CHUNK // m)
-    found_a, found_b = [], []
-    for start in range(0, n, rows):
-        stop = min(n, start + rows)
-        dx = a[start:stop, 0, None] - b[None, :, 0]
-        dy = a[start:stop, 1, None] - b[None, :, 1]
-        reach = radius_a[start:stop, None] + radius_b[None, :]
-        near = dx * dx + dy * dy <= reach * reach
-        if groups_a is not None:
-            near &= groups_a[start:stop, None] == groups_b[None, :]
-        ia, ib = np.nonzero(near)
-        found_a.append(ia + start)
-        found_b.append(ib)
-    return np.concatenate(found_a), np.concatenate(found_b)
+    if n * m <= _DENSE_PAIRS:
+        return _dense_pairs(a, b, radius_a, radius_b, groups_a, groups_b)
+    return _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b)
+
+
+def _dense_pairs(a, b, radius_a, radius_b, groups_a, groups_b):
+    dx = a[:, 0, None] - b[None, :, 0]
+    dy = a[:, 1, None] - b[None, :, 1]
+    reach = radius_a[:, None] + radius_b[None, :]
+    near = dx * dx + dy * dy <= reach * reach
+    if groups_a is not None:
+        near &= groups_a[:, None] == groups_b[None, :]
+    ia, ib = np.nonzero(near)
+    return ia.astype(np.int64), ib.astype(np.int64)
+
+
+def _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b):
+    """Sweep along x: candidates of a box of `a` are the boxes of `b` (of its group) within its reach in x.
+
+    Groups are laid side by side on the x axis (group g shifted by g spans), so one sort and two
+    binary searches serve all of them; memory stays linear in the number of candidates, which a
+    sweep with thousands of boxes needs.
+    """
+    n, m = a.shape[0], b.shape[0]
+    xa, xb = a[:, 0], b[:, 0]
+    reach = radius_a + radius_b.max()
+    if groups_a is not None:
+        low = min(xa.min(), xb.min())
+        span = max(xa.max(), xb.max()) - low + 2.0 * reach.max() + 1.0
+        key_a = groups_a * span + (xa - low)
+        key_b = groups_b * span + (xb - low)
+    else:
+        key_a, key_b = xa, xb
+    order_b = np.argsort(key_b, kind="stable")
+    sorted_b = key_b[order_b]
+    # The margin absorbs the rounding of the shifted keys; the exact test below decides.
+    margin = 1e-6 * (1.0 + np.abs(key_a))
+    lo = np.searchsorted(sorted_b, key_a - reach - margin, side="left")
+    hi = np.searchsorted(sorted_b, key_a + reach + margin, side="right")
+    count = hi - lo
+    ia = np.repeat(np.arange(n, dtype=np.int64), count)
+    offset = np.arange(ia.size) - np.repeat(np.cumsum(count) - count, count)
+    ib = order_b[lo[ia] + offset].astype(np.int64)
+    dx = xa[ia] - xb[ib]
+    dy = a[ia, 1] - b[ib, 1]
+    rr = radius_a[ia] + radius_b[ib]
+    keep = dx * dx + dy * dy <= rr * rr
+    if groups_a is not None:
+        keep &= groups_a[ia] == groups_b[ib]
+    ia, ib = ia[keep], ib[keep]
+    order = np.argsort(ia * m + ib, kind="stable")
+    return ia[order], ib[order]
 
 
 def overlapping_pairs(

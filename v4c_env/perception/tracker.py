@@ -1,0 +1,956 @@
+"""AB3DMOT, the training-free 3-D multi-object tracker of the seed pipeline, run online in the city frame.
+
+The algorithm (DESIGN.md §4, AB3DMOT as Valeo4Cast runs it on Argoverse 2):
+
+- State [x, y, z, theta, l, w, h, vx, vy, vz] per track, a constant-velocity Kalman filter with no dt
+  (velocity in metres per sweep): F = I + (position <- velocity), H = [I7 | 0],
+  P0 = diag(10 x7, 10000 x3), Q = diag(1 x7, 0.01 x3), R = I7.
+- Each sweep: predict every live track and wrap theta to [-pi, pi); associate per class on the 3-D
+  IoU of predicted boxes and detections, greedily (all same-class pairs by decreasing IoU, first come
+  first served), then drop matches with IoU < 0.1; for a match, correct the orientation of the
+  prediction (flip it by pi when pi/2 < |theta_obs - theta_pred| < 3pi/2, then bring it within pi of
+  the observation), update, and wrap theta again; every unmatched detection starts a track; a track
+  unmatched for `max_age` = 3 sweeps in a row ends. No minimum number of hits.
+- Output of a sweep: every track updated (or started) in that sweep, with its id, its updated box,
+  class, score = the mean of the detection scores it was matched to, and velocity (state velocity x
+  10 Hz, m/s).
+- Gap interpolation (the paper's fragment fix): when a track that missed its object for g <=
+  `max_gap` sweeps is matched again, the g missing sweeps get boxes linearly interpolated between the
+  last box before the gap and the new one. They enter the track's history (valid, flagged as
+  interpolated) and `Tracker.fills`, so `run_tracker` adds them to the earlier sweeps' outputs.
+
+Two backends give the same tracks:
+
+- `"filterpy"`, the reference: one `filterpy.kalman.KalmanFilter` per track and per-class lists, as
+  the seed code does.
+- `"batched"` (the default, used by the environment): all tracks of a sweep in stacked numpy arrays,
+  predict and update vectorised over (n, 10, 10) covariances (the update solves the stacked (n, 7, 7)
+  innovation systems), one IoU call over the same-class pairs whose footprints can meet. Per-class
+  association and a single greedy pass over all same-class pairs are the same thing, since classes
+  never compete for a detection.
+
+Choices the seed code leaves open, fixed here so both backends agree: a detection's yaw is wrapped to
+[-pi, pi) when it starts a track; ties in IoU go to the lower detection index, then the older track;
+track ids are unique over all classes, given in the order of the detections that start them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, Sequence
+
+import numpy as np
+
+from v4c_env.perception.boxes import _overlapping_pairs, _pair_iou_3d, iou_3d
+from v4c_env.perception.detections import Detections
+from v4c_env.perception.interpolation import interpolate_boxes
+from v4c_env.taxonomy import NUM_CLASSES
+
+BACKENDS = ("batched", "filterpy")
+
+DIM_X = 10
+DIM_Z = 7
+# Box order (Scene: x, y, z, l, w, h, yaw) <-> state order (x, y, z, theta, l, w, h).
+BOX_TO_STATE = np.array([0, 1, 2, 6, 3, 4, 5])
+STATE_TO_BOX = np.array([0, 1, 2, 4, 5, 6, 3])
+
+F = np.eye(DIM_X)
+F[0, 7] = F[1, 8] = F[2, 9] = 1.0
+H = np.eye(DIM_Z, DIM_X)
+P0 = np.diag([10.0] * 7 + [10000.0] * 3)
+Q = np.diag([1.0] * 7 + [0.01] * 3)
+R = np.eye(DIM_Z)
+_Q_DIAG = np.diag(Q).copy()
+_EYE_X = np.eye(DIM_X)
+_DIAG = np.arange(DIM_X)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Parameters of AB3DMOT as the seed runs it.
+
+    Attributes:
+        iou_threshold: a greedy match with 3-D IoU below this is dropped (0.1).
+        max_age: a track unmatched for this many sweeps in a row ends (3).
+        max_gap: longest gap (sweeps) filled by interpolation when a track is matched again; 0
+            disables it. A surviving track misses at most max_age - 1 sweeps, so 2 fills every gap.
+        history: sweeps of past kept per track for `Tracker.history` (21: 2 s at 10 Hz + now).
+        sweep_hz: sweep rate, turns velocities from metres per sweep into m/s.
+    """
+
+    iou_threshold: float = 0.1
+    max_age: int = 3
+    max_gap: int = 2
+    history: int = 21
+    sweep_hz: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.iou_threshold) and 0.0 <= self.iou_threshold <= 1.0):
+            raise ValueError(f"TrackerConfig.iou_threshold must be in [0, 1], got {self.iou_threshold}")
+        for name, low in (("max_age", 1), ("max_gap", 0), ("history", 1)):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
+                raise ValueError(f"TrackerConfig.{name} must be an integer >= {low}, got {value!r}")
+        if not (np.isfinite(self.sweep_hz) and self.sweep_hz > 0):
+            raise ValueError(f"TrackerConfig.sweep_hz must be positive, got {self.sweep_hz}")
+
+
+@dataclass(frozen=True)
+class SweepTracks:
+    """Tracks output for one sweep, sorted by track id.
+
+    Attributes:
+        sweep_index: index of the sweep since the tracker's reset.
+        timestamp_ns: the sweep's timestamp.
+        track_ids: (n,) int64, unique over the log and over classes.
+        boxes: (n, 7) float64, x, y, z, length, width, height, yaw in the city frame.
+        class_ids: (n,) int16, index into taxonomy.CATEGORIES.
+        scores: (n,) float64, mean score of the detections matched to the track so far.
+        velocities: (n, 3) float64, m/s in the city frame (the filter's velocity; for an
+            interpolated box, the mean velocity over its gap).
+        hits: (n,) int64, detections matched to the track so far.
+        interpolated: (n,) bool, True for a box filled in by gap interpolation.
+    """
+
+    sweep_index: int
+    timestamp_ns: int
+    track_ids: np.ndarray
+    boxes: np.ndarray
+    class_ids: np.ndarray
+    scores: np.ndarray
+    velocities: np.ndarray
+    hits: np.ndarray
+    interpolated: np.ndarray
+
+    def __len__(self) -> int:
+        return self.track_ids.shape[0]
+
+    @staticmethod
+    def empty(sweep_index: int, timestamp_ns: int) -> "SweepTracks":
+        return SweepTracks(
+            sweep_index,
+            timestamp_ns,
+            np.zeros(0, dtype=np.int64),
+            np.zeros((0, 7)),
+            np.zeros(0, dtype=np.int16),
+            np.zeros(0),
+            np.zeros((0, 3)),
+            np.zeros(0, dtype=np.int64),
+            np.zeros(0, dtype=bool),
+        )
+
+    @staticmethod
+    def concatenate(parts: Sequence["SweepTracks"]) -> "SweepTracks":
+        """Merge outputs of the same sweep (e.g. its own and later gap fills), sorted by track id."""
+        if not parts:
+            raise ValueError("SweepTracks.concatenate needs at least one part")
+        if len(parts) == 1:
+            return parts[0]
+        ids = np.concatenate([p.track_ids for p in parts])
+        order = np.argsort(ids, kind="stable")
+
+        def cat(name):
+            return np.concatenate([getattr(p, name) for p in parts])[order]
+
+        return SweepTracks(
+            parts[0].sweep_index,
+            parts[0].timestamp_ns,
+            ids[order],
+            cat("boxes"),
+            cat("class_ids"),
+            cat("scores"),
+            cat("velocities"),
+            cat("hits"),
+            cat("interpolated"),
+        )
+
+
+@dataclass(frozen=True)
+class TrackHistory:
+    """The recent past of some live tracks, oldest sweep first, the last column being the current sweep.
+
+    Attributes:
+        track_ids: (n,) int64.
+        class_ids: (n,) int16.
+        boxes: (n, horizon, 7) float64 output boxes (updated or interpolated), 0 where not valid.
+        valid: (n, horizon) bool, True where the track has a box (interpolated ones included).
+        interpolated: (n, horizon) bool, True where the box was filled in by gap interpolation.
+        timestamps_ns: (horizon,) int64, timestamp of each sweep, 0 for sweeps before the first.
+    """
+
+    track_ids: np.ndarray
+    class_ids: np.ndarray
+    boxes: np.ndarray
+    valid: np.ndarray
+    interpolated: np.ndarray
+    timestamps_ns: np.ndarray
+
+    def __len__(self) -> int:
+        return self.track_ids.shape[0]
+
+
+@dataclass(frozen=True)
+class TrackerState:
+    """The filters of every live track (for tests and analysis), sorted by track id.
+
+    Attributes:
+        track_ids: (n,) int64. class_ids: (n,) int16.
+        x: (n, 10) float64 state [x, y, z, theta, l, w, h, vx, vy, vz], velocity in metres per sweep.
+        P: (n, 10, 10) float64 covariances.
+        time_since_update: (n,) int64, 0 for a track updated in the last sweep.
+        hits: (n,) int64. score_sum: (n,) float64.
+    """
+
+    track_ids: np.ndarray
+    class_ids: np.ndarray
+    x: np.ndarray
+    P: np.ndarray
+    time_since_update: np.ndarray
+    hits: np.ndarray
+    score_sum: np.ndarray
+
+
+def wrap_angle(angle):
+    """Angles in [-pi, pi), left bit-identical when already there (so repeated wrapping does not drift)."""
+    angle = np.asarray(angle, dtype=np.float64)
+    if angle.size == 0 or (angle.min() >= -np.pi and angle.max() < np.pi):
+        return angle
+    inside = (angle >= -np.pi) & (angle < np.pi)
+    wrapped = (angle + np.pi) % (2.0 * np.pi) - np.pi
+    wrapped = np.where(wrapped >= np.pi, wrapped - 2.0 * np.pi, wrapped)
+    return np.where(inside, angle, wrapped)
+
+
+def orientation_correction(theta_pred, theta_obs):
+    """AB3DMOT's orientation correction of a prediction before its update.
+
+    Both angles are wrapped to [-pi, pi); a prediction more than 90 degrees off the observation is
+    turned by pi (a detector's heading is often reversed); a remaining difference of at least 3pi/2
+    (the two sides of the seam) is removed by moving the prediction by 2pi, so the innovation on
+    theta stays within pi/2.
+
+    Args:
+        theta_pred, theta_obs: scalars or arrays of the same shape.
+
+    Returns:
+        (theta_pred, theta_obs), corrected; theta_pred may leave [-pi, pi), the update's wrap fixes it.
+    """
+    pred = wrap_angle(theta_pred)
+    obs = wrap_angle(theta_obs)
+    diff = np.abs(obs - pred)
+    flip = (diff > np.pi / 2) & (diff < 3 * np.pi / 2)
+    pred = np.where(flip, wrap_angle(pred + np.pi), pred)
+    seam = np.abs(obs - pred) >= 3 * np.pi / 2
+    pred = np.where(seam, np.where(obs > 0, pred + 2 * np.pi, pred - 2 * np.pi), pred)
+    return pred, obs
+
+
+def greedy_match(
+    iou: np.ndarray, det_index: np.ndarray, trk_index: np.ndarray, threshold: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy assignment over candidate pairs: by decreasing IoU, a pair is taken when both are free.
+
+    Pairs below `threshold` are dropped. Taking them greedily first and dropping them afterwards, as
+    AB3DMOT does, gives the same matches: every pair at or above the threshold comes first.
+
+    Args:
+        iou: (P,) float64 IoU of each candidate pair.
+        det_index, trk_index: (P,) int64, in row-major (detection, then track) order, which breaks
+            ties in IoU.
+        threshold: the minimum IoU of a match.
+
+    Returns:
+        (matched_det, matched_trk): (k,) int64 each, in the order taken.
+    """
+    keep = iou >= threshold
+    if not keep.all():
+        iou, det_index, trk_index = iou[keep], det_index[keep], trk_index[keep]
+    order = np.argsort(-iou, kind="stable")
+    det_index, trk_index = det_index[order], trk_index[order]
+    # Most sweeps have no contested pair: then every candidate is a match.
+    if det_index.size == 0 or (
+        np.bincount(det_index).max() == 1 and np.bincount(trk_index).max() == 1
+    ):
+        return det_index, trk_index
+    taken_det: set[int] = set()
+    taken_trk: set[int] = set()
+    out_det, out_trk = [], []
+    for d, t in zip(det_index.tolist(), trk_index.tolist()):
+        if d not in taken_det and t not in taken_trk:
+            taken_det.add(d)
+            taken_trk.add(t)
+            out_det.append(d)
+            out_trk.append(t)
+    return np.asarray(out_det, dtype=np.int64), np.asarray(out_trk, dtype=np.int64)
+
+
+def kalman_gain(pht: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """K = P H^T S^-1 for stacks of filters, without forming S^-1.
+
+    AB3DMOT's model is block diagonal: x, y and z each couple only with their own velocity, and
+    theta, l, w, h with nothing, so the observed block of P, hence S = H P H^T + R, stays diagonal
+    and the gain is a division. Any other S (another model, or a user's P) takes the stacked
+    solve S^T K^T = (P H^T)^T.
+
+    Args:
+        pht: (k, dim_x, dim_z) P H^T.
+        S: (k, dim_z, dim_z) innovation covariances.
+
+    Returns:
+        (k, dim_x, dim_z) gains.
+    """
+    diag = np.diagonal(S, axis1=1, axis2=2)
+    if np.count_nonzero(S) == np.count_nonzero(diag):
+        return pht / diag[:, None, :]
+    return np.linalg.solve(np.swapaxes(S, 1, 2), np.swapaxes(pht, 1, 2)).swapaxes(1, 2)
+
+
+def _validate(detections: Detections, sweep: int, last_timestamp: int | None) -> tuple:
+    """Checked (boxes (m, 7), class_ids (m,), scores (m,), timestamp) of one sweep's detections.
+
+    Detections validates itself on construction, but its arrays stay writable, and the tracker must
+    not silently track NaN; every error names the field and the sweep.
+    """
+    timestamp = getattr(detections, "timestamp_ns", None)
+    where = f"tracker sweep {sweep} (timestamp_ns {timestamp})"
+    try:
+        timestamp = int(timestamp)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: timestamp_ns must be an integer") from None
+    if last_timestamp is not None and timestamp <= last_timestamp:
+        raise ValueError(
+            f"{where}: timestamp_ns goes backwards (previous sweep at {last_timestamp}); "
+            "sweeps must be fed in strictly increasing time"
+        )
+    boxes = np.asarray(detections.boxes, dtype=np.float64)
+    class_ids = np.asarray(detections.class_ids)
+    scores = np.asarray(detections.scores, dtype=np.float64)
+    m = scores.shape[0] if scores.ndim == 1 else -1
+    if scores.ndim != 1:
+        raise ValueError(f"{where}: scores has shape {scores.shape}, expected (num_detections,)")
+    if boxes.shape != (m, 7):
+        raise ValueError(f"{where}: boxes has shape {boxes.shape}, expected ({m}, 7)")
+    if class_ids.shape != (m,) or (m and class_ids.dtype.kind not in "iu"):
+        raise ValueError(f"{where}: class_ids has shape {class_ids.shape} and dtype {class_ids.dtype}, "
+                         f"expected ({m},) integers")
+    if m == 0:
+        return boxes, class_ids.astype(np.int16), scores, timestamp
+    if not np.isfinite(boxes).all():
+        rows = np.nonzero(~np.isfinite(boxes).all(axis=1))[0]
+        raise ValueError(f"{where}: boxes contains NaN or infinity (rows {rows[:5].tolist()})")
+    if (boxes[:, 3:6] <= 0).any():
+        rows = np.nonzero((boxes[:, 3:6] <= 0).any(axis=1))[0]
+        raise ValueError(f"{where}: boxes has a non-positive length, width or height (rows {rows[:5].tolist()})")
+    if class_ids.min() < 0 or class_ids.max() >= NUM_CLASSES:
+        raise ValueError(f"{where}: class_ids has an unknown class id (valid: 0..{NUM_CLASSES - 1})")
+    if not np.isfinite(scores).all() or (scores < 0).any() or (scores > 1).any():
+        raise ValueError(f"{where}: scores must be finite and in [0, 1]")
+    return boxes, class_ids.astype(np.int16), scores, timestamp
+
+
+class _Backend(Protocol):
+    def step(self, boxes, class_ids, scores, sweep, timestamp) -> tuple[SweepTracks, tuple[SweepTracks, ...]]: ...
+
+    def history(self, track_ids: np.ndarray, horizon: int, sweep: int, timestamps: np.ndarray) -> TrackHistory: ...
+
+    def state(self) -> TrackerState: ...
+
+    def live_ids(self) -> np.ndarray: ...
+
+
+def _fill_velocity(start: np.ndarray, end: np.ndarray, steps, hz: float) -> np.ndarray:
+    return (end[..., :3] - start[..., :3]) / np.asarray(steps, dtype=np.float64)[..., None] * hz
+
+
+# ---------------------------------------------------------------------------------------------------
+# Reference backend: filterpy, one KalmanFilter per track, per-class lists (the seed's structure).
+
+
+class _FilterpyTrack:
+    __slots__ = ("kf", "track_id", "class_id", "time_since_update", "hits", "score_sum",
+                 "last_sweep", "last_box", "past")
+
+    def __init__(self, box: np.ndarray, track_id: int, class_id: int, score: float, sweep: int):
+        from filterpy.kalman import KalmanFilter
+
+        kf = KalmanFilter(dim_x=DIM_X, dim_z=DIM_Z)
+        kf.F = F.copy()
+        kf.H = H.copy()
+        kf.P = P0.copy()
+        kf.Q = Q.copy()
+        kf.R = R.copy()
+        state = box[BOX_TO_STATE].copy()
+        state[3] = wrap_angle(state[3])
+        kf.x[:DIM_Z, 0] = state
+        self.kf = kf
+        self.track_id = track_id
+        self.class_id = class_id
+        self.time_since_update = 0
+        self.hits = 1
+        self.score_sum = float(score)
+        self.last_sweep = sweep
+        self.last_box = state[STATE_TO_BOX]
+        self.past: dict[int, tuple[np.ndarray, bool]] = {sweep: (self.last_box, False)}
+
+    def box(self) -> np.ndarray:
+        return self.kf.x[:DIM_Z, 0][STATE_TO_BOX].copy()
+
+
+class _FilterpyBackend:
+    """The reference: readable, per-track, as the seed code; slow."""
+
+    def __init__(self, config: TrackerConfig):
+        self.config = config
+        self.tracks: dict[int, list[_FilterpyTrack]] = {}
+        self.next_id = 0
+
+    def _all(self) -> list[_FilterpyTrack]:
+        return sorted((t for ts in self.tracks.values() for t in ts), key=lambda t: t.track_id)
+
+    def step(self, boxes, class_ids, scores, sweep, timestamp):
+        cfg = self.config
+        for tracks in self.tracks.values():
+            for trk in tracks:
+                trk.kf.predict()
+                trk.kf.x[3, 0] = wrap_angle(trk.kf.x[3, 0])
+                trk.time_since_update += 1
+
+        fills: dict[int, list[tuple[_FilterpyTrack, np.ndarray, np.ndarray]]] = {}
+        unmatched_all: list[int] = []
+        for c in sorted(set(self.tracks) | set(np.unique(class_ids).tolist())):
+            tracks = self.tracks.get(c, [])
+            det_idx = np.nonzero(class_ids == c)[0]
+            if tracks and det_idx.size:
+                predicted = np.stack([t.box() for t in tracks])
+                aff = iou_3d(boxes[det_idx], predicted)  # (dets, tracks), as AB3DMOT's affinity
+                flat = aff.reshape(-1)
+                order = np.argsort(-flat, kind="stable")
+                det_taken = [-1] * det_idx.size
+                trk_taken = [-1] * len(tracks)
+                matches = []
+                for k in order:
+                    d, t = divmod(int(k), len(tracks))
+                    if det_taken[d] == -1 and trk_taken[t] == -1:
+                        det_taken[d], trk_taken[t] = t, d
+                        matches.append((d, t))
+                matches = [(d, t) for d, t in matches if aff[d, t] >= cfg.iou_threshold]
+            else:
+                matches = []
+            matched_dets = {d for d, _ in matches}
+            unmatched_all.extend(int(det_idx[d]) for d in range(det_idx.size) if d not in matched_dets)
+            for d, t in matches:
+                trk = tracks[t]
+                det = int(det_idx[d])
+                z = boxes[det][BOX_TO_STATE].copy()
+                pred, obs = orientation_correction(trk.kf.x[3, 0], z[3])
+                trk.kf.x[3, 0] = pred
+                z[3] = obs
+                trk.kf.update(z)
+                trk.kf.x[3, 0] = wrap_angle(trk.kf.x[3, 0])
+                gap = sweep - trk.last_sweep - 1
+                new_box = trk.box()
+                if 1 <= gap <= cfg.max_gap:
+                    for k in range(1, gap + 1):
+                        filled = interpolate_boxes(trk.last_box, new_box, k / (gap + 1))
+                        trk.past[trk.last_sweep + k] = (filled, True)
+                        velocity = _fill_velocity(trk.last_box, new_box, gap + 1, cfg.sweep_hz)
+                        fills.setdefault(trk.last_sweep + k, []).append((trk, filled, velocity))
+                trk.time_since_update = 0
+                trk.hits += 1
+                trk.score_sum += float(scores[det])
+                trk.last_sweep = sweep
+                trk.last_box = new_box
+                trk.past[sweep] = (new_box, False)
+
+        for det in sorted(unmatched_all):
+            c = int(class_ids[det])
+            trk = _FilterpyTrack(boxes[det], self.next_id, c, scores[det], sweep)
+            self.next_id += 1
+            self.tracks.setdefault(c, []).append(trk)
+
+        updated = [t for t in self._all() if t.time_since_update == 0]
+        output = self._sweep_tracks(
+            sweep, timestamp, updated, [t.box() for t in updated],
+            [t.kf.x[7:, 0] * cfg.sweep_hz for t in updated], interpolated=False,
+        )
+        fill_out = tuple(
+            self._sweep_tracks(s, None, [f[0] for f in fs], [f[1] for f in fs], [f[2] for f in fs], True)
+            for s, fs in sorted(fills.items())
+        )
+
+        oldest = sweep - cfg.history + 1
+        for c in list(self.tracks):
+            alive = [t for t in self.tracks[c] if t.time_since_update < cfg.max_age]
+            for t in alive:
+                for s in [s for s in t.past if s < oldest]:
+                    del t.past[s]
+            if alive:
+                self.tracks[c] = alive
+            else:
+                del self.tracks[c]
+        return output, fill_out
+
+    @staticmethod
+    def _sweep_tracks(sweep, timestamp, tracks, boxes, velocities, interpolated) -> SweepTracks:
+        if not tracks:
+            return SweepTracks.empty(sweep, timestamp)
+        order = np.argsort([t.track_id for t in tracks], kind="stable")
+        tracks = [tracks[i] for i in order]
+        n = len(tracks)
+        return SweepTracks(
+            sweep,
+            timestamp,
+            np.array([t.track_id for t in tracks], dtype=np.int64),
+            np.stack([boxes[i] for i in order]).astype(np.float64),
+            np.array([t.class_id for t in tracks], dtype=np.int16),
+            np.array([t.score_sum / t.hits for t in tracks]),
+            np.stack([velocities[i] for i in order]).astype(np.float64),
+            np.array([t.hits for t in tracks], dtype=np.int64),
+            np.full(n, interpolated),
+        )
+
+    def history(self, track_ids, horizon, sweep, timestamps):
+        by_id = {t.track_id: t for t in self._all()}
+        n = len(track_ids)
+        boxes = np.zeros((n, horizon, 7))
+        valid = np.zeros((n, horizon), dtype=bool)
+        interp = np.zeros((n, horizon), dtype=bool)
+        class_ids = np.zeros(n, dtype=np.int16)
+        for i, tid in enumerate(track_ids.tolist()):
+            trk = by_id[tid]
+            class_ids[i] = trk.class_id
+            for j in range(horizon):
+                entry = trk.past.get(sweep - horizon + 1 + j)
+                if entry is not None:
+                    boxes[i, j], interp[i, j] = entry
+                    valid[i, j] = True
+        return TrackHistory(track_ids.copy(), class_ids, boxes, valid, interp, timestamps)
+
+    def live_ids(self) -> np.ndarray:
+        return np.array([t.track_id for t in self._all()], dtype=np.int64)
+
+    def state(self) -> TrackerState:
+        tracks = self._all()
+        return TrackerState(
+            np.array([t.track_id for t in tracks], dtype=np.int64),
+            np.array([t.class_id for t in tracks], dtype=np.int16),
+            np.array([t.kf.x[:, 0] for t in tracks]).reshape(-1, DIM_X),
+            np.array([t.kf.P for t in tracks]).reshape(-1, DIM_X, DIM_X),
+            np.array([t.time_since_update for t in tracks], dtype=np.int64),
+            np.array([t.hits for t in tracks], dtype=np.int64),
+            np.array([t.score_sum for t in tracks], dtype=np.float64),
+        )
+
+
+# ---------------------------------------------------------------------------------------------------
+# Batched backend: every live track in stacked arrays, rows in birth (= id) order.
+
+# Columns of the packed per-track arrays. Births and deaths then cost one concatenation or one
+# compression per array instead of one per field, which matters at ~1,000 sweeps a second.
+_META_ID, _META_CLS, _META_TSU, _META_HITS, _META_LAST = range(5)
+_T_X = slice(0, DIM_X)
+_T_P = slice(DIM_X, DIM_X + DIM_X * DIM_X)
+_T_SCORE = DIM_X + DIM_X * DIM_X
+_T_BOX = slice(_T_SCORE + 1, _T_SCORE + 8)
+_T_WIDTH = _T_SCORE + 8
+_VALID, _INTERP = 1, 2  # bits of the history flags
+
+
+class _BatchedBackend:
+    """All tracks of a sweep at once; equals the filterpy backend to rounding.
+
+    Per track (rows in id order): `meta` (n, 5) int64 = id, class, time since update, hits, sweep of
+    the last update; `table` (n, 118) float64 = state x (10), covariance P (100), score sum, last
+    output box (7); `past` (n, history, 7) ring buffer of output boxes, column = sweep % history,
+    with `flags` (n, history) int8 bits valid / interpolated. Attributes ids, x, P, ... are views.
+    """
+
+    def __init__(self, config: TrackerConfig):
+        self.config = config
+        h = config.history
+        self.n = 0
+        self._allocate(64)
+        self.next_id = 0
+
+    def _allocate(self, capacity: int) -> None:
+        # Buffers with spare rows: a birth writes into them instead of copying every track's
+        # history, and a death compacts in place.
+        h = self.config.history
+        old = getattr(self, "_buffers", None)
+        self._buffers = (
+            np.zeros((capacity, 5), dtype=np.int64),
+            np.zeros((capacity, _T_WIDTH)),
+            np.zeros((capacity, h, 7)),
+            np.zeros((capacity, h), dtype=np.int8),
+        )
+        if old is not None:
+            for new, buf in zip(self._buffers, old):
+                new[: self.n] = buf[: self.n]
+        self._bind()
+
+    def _bind(self) -> None:
+        n = self.n
+        self.meta, self.table, self.past, self.flags = (buf[:n] for buf in self._buffers)
+        meta, table = self.meta, self.table
+        self.ids = meta[:, _META_ID]
+        self.cls = meta[:, _META_CLS]
+        self.tsu = meta[:, _META_TSU]
+        self.hits = meta[:, _META_HITS]
+        self.last_sweep = meta[:, _META_LAST]
+        self.x = table[:, _T_X]
+        self.P = table[:, _T_P].reshape(-1, DIM_X, DIM_X)
+        self.score_sum = table[:, _T_SCORE]
+        self.last_box = table[:, _T_BOX]
+
+    def _predict(self) -> None:
+        # F x and F P F^T written out: F only adds velocity rows/columns onto position ones, and
+        # adding exact zeros, as the dense products do, changes nothing, so this is bit-identical
+        # to filterpy's dot products.
+        x, P = self.x, self.P
+        x[:, :3] += x[:, 7:]
+        P[:, :3, :] += P[:, 7:, :]
+        P[:, :, :3] += P[:, :, 7:]
+        P[:, _DIAG, _DIAG] += _Q_DIAG
+        # theta has no velocity in F, so the prediction leaves it as wrapped by the last update:
+        # AB3DMOT's wrap after predict is the identity here.
+        self.tsu += 1
+
+    def _update(self, rows: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Kalman update of tracks `rows` (k,) with observations z (k, 7) in state order (filterpy's
+        equations); returns the updated states (k, 10)."""
+        x = self.x[rows]
+        P = self.P[rows]
+        pred, obs = orientation_correction(x[:, 3], z[:, 3])
+        x[:, 3] = pred
+        z[:, 3] = obs
+        y = z - x[:, :DIM_Z]
+        pht = P[:, :, :DIM_Z]  # P H^T, (k, 10, 7)
+        S = P[:, :DIM_Z, :DIM_Z] + R  # H P H^T + R, (k, 7, 7)
+        K = kalman_gain(pht, S)
+        x += (K @ y[:, :, None])[:, :, 0]
+        i_kh = np.zeros((rows.size, DIM_X, DIM_X))
+        i_kh[:, :, :DIM_Z] = -K
+        i_kh[:, _DIAG, _DIAG] += 1.0  # I - K H, H = [I7 | 0]
+        # Joseph form with R = I, as filterpy computes it.
+        P = i_kh @ P @ np.swapaxes(i_kh, 1, 2) + K @ np.swapaxes(K, 1, 2)
+        x[:, 3] = wrap_angle(x[:, 3])
+        self.x[rows] = x
+        self.P[rows] = P
+        return x
+
+    def step(self, boxes, class_ids, scores, sweep, timestamp):
+        cfg = self.config
+        col = sweep % cfg.history
+        if self.ids.size:
+            self._predict()
+            self.flags[:, col] = 0
+
+        m = boxes.shape[0]
+        matched_det = matched_trk = np.zeros(0, dtype=np.int64)
+        if self.ids.size and m:
+            predicted = self.x[:, STATE_TO_BOX]
+            di, ti = _overlapping_pairs(boxes, predicted, class_ids, self.cls)
+            if di.size:
+                iou = _pair_iou_3d(boxes[di], predicted[ti])
+                matched_det, matched_trk = greedy_match(iou, di, ti, cfg.iou_threshold)
+
+        fills: tuple[SweepTracks, ...] = ()
+        if matched_trk.size:
+            # Rows in id order, so that the gap fills come out sorted.
+            order = np.argsort(matched_trk)
+            rows, matched_det = matched_trk[order], matched_det[order]
+            new_box = self._update(rows, boxes[matched_det][:, BOX_TO_STATE])[:, STATE_TO_BOX]
+            self.tsu[rows] = 0
+            self.hits[rows] += 1
+            self.score_sum[rows] += scores[matched_det]
+            if cfg.max_gap:
+                fills = self._fill_gaps(rows, new_box, sweep)
+            self.last_sweep[rows] = sweep
+            self.last_box[rows] = new_box
+            self.past[rows, col] = new_box
+            self.flags[rows, col] = _VALID
+
+        if m > matched_det.size:
+            free = np.ones(m, dtype=bool)
+            free[matched_det] = False
+            self._birth(np.nonzero(free)[0], boxes, class_ids, scores, sweep, col)
+
+        out = np.nonzero(self.tsu == 0)[0]  # rows are in id order already
+        x = self.x[out]
+        hits = self.hits[out]
+        output = SweepTracks(
+            sweep,
+            timestamp,
+            self.ids[out],
+            x[:, STATE_TO_BOX],
+            self.cls[out].astype(np.int16),
+            self.score_sum[out] / hits,
+            x[:, 7:] * cfg.sweep_hz,
+            hits,
+            np.zeros(out.size, dtype=bool),
+        )
+        dead = self.tsu >= cfg.max_age
+        if dead.any():
+            keep = ~dead
+            n = int(keep.sum())
+            for buf in self._buffers:
+                buf[:n] = buf[: self.n][keep]
+            self.n = n
+            self._bind()
+        return output, fills
+
+    def _fill_gaps(self, rows: np.ndarray, new_box: np.ndarray, sweep: int) -> tuple[SweepTracks, ...]:
+        cfg = self.config
+        gap = sweep - self.last_sweep[rows] - 1
+        has_gap = (gap >= 1) & (gap <= cfg.max_gap)
+        if not has_gap.any():
+            return ()
+        by_sweep: dict[int, list[SweepTracks]] = {}
+        for g in range(1, cfg.max_gap + 1):
+            sel = np.nonzero(gap == g)[0]
+            if not sel.size:
+                continue
+            r = rows[sel]
+            start = self.last_box[r]
+            end = new_box[sel]
+            velocity = _fill_velocity(start, end, np.full(sel.size, g + 1), cfg.sweep_hz)
+            for k in range(1, g + 1):
+                filled = interpolate_boxes(start, end, np.full(sel.size, k / (g + 1)))
+                s = sweep - g - 1 + k
+                if sweep - s < cfg.history:
+                    c = s % cfg.history
+                    self.past[r, c] = filled
+                    self.flags[r, c] = _VALID | _INTERP
+                by_sweep.setdefault(s, []).append(
+                    SweepTracks(
+                        s, None, self.ids[r], filled, self.cls[r].astype(np.int16),
+                        self.score_sum[r] / self.hits[r], velocity, self.hits[r],
+                        np.ones(sel.size, dtype=bool),
+                    )
+                )
+        return tuple(SweepTracks.concatenate(parts) for _, parts in sorted(by_sweep.items()))
+
+    def _birth(self, dets, boxes, class_ids, scores, sweep, col) -> None:
+        b = dets.size
+        n = self.n
+        if n + b > self._buffers[0].shape[0]:
+            self._allocate(max(2 * (n + b), 64))
+        meta, table, past, flags = (buf[n : n + b] for buf in self._buffers)
+        state = boxes[dets][:, BOX_TO_STATE]
+        state[:, 3] = wrap_angle(state[:, 3])
+        meta[:, _META_ID] = self.next_id + np.arange(b)
+        meta[:, _META_CLS] = class_ids[dets]
+        meta[:, _META_TSU] = 0
+        meta[:, _META_HITS] = 1
+        meta[:, _META_LAST] = sweep
+        table[:, :DIM_Z] = state
+        table[:, DIM_Z:DIM_X] = 0.0
+        table[:, _T_P] = P0.reshape(-1)
+        table[:, _T_SCORE] = scores[dets]
+        table[:, _T_BOX] = state[:, STATE_TO_BOX]
+        past[:] = 0.0
+        past[:, col] = table[:, _T_BOX]
+        flags[:] = 0
+        flags[:, col] = _VALID
+        self.next_id += b
+        self.n = n + b
+        self._bind()
+
+    def history(self, track_ids, horizon, sweep, timestamps):
+        rows = np.searchsorted(self.ids, track_ids)
+        cols = (sweep - horizon + 1 + np.arange(horizon)) % self.config.history
+        flags = self.flags[rows][:, cols]
+        valid = (flags & _VALID) != 0
+        boxes = np.where(valid[..., None], self.past[rows][:, cols], 0.0)
+        return TrackHistory(
+            track_ids.copy(), self.cls[rows].astype(np.int16), boxes, valid, (flags & _INTERP) != 0, timestamps
+        )
+
+    def live_ids(self) -> np.ndarray:
+        return self.ids.copy()
+
+    def state(self) -> TrackerState:
+        return TrackerState(
+            self.ids.copy(), self.cls.astype(np.int16), self.x.copy(), self.P.copy(), self.tsu.copy(),
+            self.hits.copy(), self.score_sum.copy(),
+        )
+
+
+# ---------------------------------------------------------------------------------------------------
+
+
+class Tracker:
+    """Online AB3DMOT: feed one sweep of detections at a time, in time order.
+
+    Args:
+        config: a TrackerConfig (defaults: the seed's parameters).
+        backend: "batched" (fast, the default) or "filterpy" (the reference).
+
+    Example:
+        tracker = Tracker()
+        for detections in sweeps:
+            tracks = tracker.step(detections)        # SweepTracks of this sweep
+            past = tracker.history(horizon=21)       # TrackHistory of those tracks
+    """
+
+    def __init__(self, config: TrackerConfig | None = None, *, backend: str = "batched"):
+        if config is None:
+            config = TrackerConfig()
+        if not isinstance(config, TrackerConfig):
+            raise ValueError(f"config must be a TrackerConfig, got {type(config).__name__}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.config = config
+        self.backend = backend
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every track; ids start again from 0."""
+        self._impl: _Backend = (_BatchedBackend if self.backend == "batched" else _FilterpyBackend)(self.config)
+        self._sweep = -1
+        self._last_timestamp: int | None = None
+        self._timestamps = np.zeros(self.config.history, dtype=np.int64)
+        self._last_output = SweepTracks.empty(-1, 0)
+        self._fills: tuple[SweepTracks, ...] = ()
+
+    @property
+    def num_sweeps(self) -> int:
+        """Sweeps processed since the last reset."""
+        return self._sweep + 1
+
+    @property
+    def fills(self) -> tuple[SweepTracks, ...]:
+        """Gap-interpolated boxes created by the last `step`, one SweepTracks per earlier sweep, in sweep order.
+
+        Their `timestamp_ns` is that sweep's timestamp and `interpolated` is all True.
+        """
+        return self._fills
+
+    def step(self, detections: Detections) -> SweepTracks:
+        """Track one sweep.
+
+        Args:
+            detections: the sweep's detections in the city frame; its timestamp must be later than
+                the previous sweep's. An empty sweep is fine (no track is output; live tracks age).
+
+        Returns:
+            SweepTracks of every track updated or started in this sweep, sorted by id.
+
+        Raises:
+            ValueError naming the field and the sweep, for NaN or infinite boxes or scores, non-positive
+            sizes, unknown class ids, wrong shapes, or a timestamp that does not move forward. The
+            tracker's state is unchanged then.
+        """
+        sweep = self._sweep + 1
+        boxes, class_ids, scores, timestamp = _validate(detections, sweep, self._last_timestamp)
+        output, fills = self._impl.step(boxes, class_ids, scores, sweep, timestamp)
+        self._sweep = sweep
+        self._last_timestamp = timestamp
+        self._timestamps[sweep % self.config.history] = timestamp
+        self._fills = tuple(
+            SweepTracks(f.sweep_index, self._timestamp_of(f.sweep_index), *_fields(f)) for f in fills
+        )
+        self._last_output = output
+        return output
+
+    def _timestamp_of(self, sweep: int) -> int | None:
+        if self._sweep - sweep < self.config.history:
+            return int(self._timestamps[sweep % self.config.history])
+        return None
+
+    def history(self, track_ids: np.ndarray | None = None, horizon: int | None = None) -> TrackHistory:
+        """Recent past of live tracks: their output and interpolated boxes over the last `horizon` sweeps.
+
+        Args:
+            track_ids: (n,) ids of live tracks; default, the tracks output by the last step, in order.
+            horizon: sweeps to return, 1..config.history (default config.history); the last
+                column is the current sweep.
+
+        Returns:
+            TrackHistory with (n, horizon) arrays.
+        """
+        horizon = self.config.history if horizon is None else int(horizon)
+        if not 1 <= horizon <= self.config.history:
+            raise ValueError(f"horizon must be in 1..{self.config.history}, got {horizon}")
+        if track_ids is None:
+            track_ids = self._last_output.track_ids
+        track_ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
+        live = self._impl.live_ids()
+        unknown = ~np.isin(track_ids, live)
+        if unknown.any():
+            raise ValueError(f"history: track_ids {track_ids[unknown][:5].tolist()} are not live tracks")
+        sweeps = self._sweep - horizon + 1 + np.arange(horizon)
+        timestamps = np.where(
+            sweeps >= 0, self._timestamps[sweeps % self.config.history], 0
+        ).astype(np.int64)
+        return self._impl.history(track_ids, horizon, self._sweep, timestamps)
+
+    def state(self) -> TrackerState:
+        """The filters of every live track (coasting ones included), sorted by id."""
+        return self._impl.state()
+
+
+def _fields(tracks: SweepTracks) -> tuple:
+    return (tracks.track_ids, tracks.boxes, tracks.class_ids, tracks.scores, tracks.velocities,
+            tracks.hits, tracks.interpolated)
+
+
+@dataclass(frozen=True)
+class TrackingLog:
+    """Tracker output over a whole log: one SweepTracks per input sweep, gap fills merged in.
+
+    Attributes:
+        sweeps: tuple of SweepTracks, sweeps[i] for the i-th input sweep, sorted by track id;
+            `interpolated` marks the boxes filled in later by gap interpolation.
+    """
+
+    sweeps: tuple[SweepTracks, ...]
+
+    def __len__(self) -> int:
+        return len(self.sweeps)
+
+    def flat(self) -> dict[str, np.ndarray]:
+        """All rows of all sweeps, for converting to evaluator formats.
+
+        Returns:
+            dict of sweep_index (K,) int64, timestamp_ns (K,) int64, track_ids (K,) int64,
+            boxes (K, 7), class_ids (K,) int16, scores (K,), velocities (K, 3), hits (K,),
+            interpolated (K,) bool.
+        """
+        parts = self.sweeps
+        count = [len(p) for p in parts]
+        return {
+            "sweep_index": np.repeat(np.arange(len(parts), dtype=np.int64), count),
+            "timestamp_ns": np.repeat(np.array([p.timestamp_ns for p in parts], dtype=np.int64), count),
+            "track_ids": np.concatenate([p.track_ids for p in parts]) if parts else np.zeros(0, np.int64),
+            "boxes": np.concatenate([p.boxes for p in parts]) if parts else np.zeros((0, 7)),
+            "class_ids": np.concatenate([p.class_ids for p in parts]) if parts else np.zeros(0, np.int16),
+            "scores": np.concatenate([p.scores for p in parts]) if parts else np.zeros(0),
+            "velocities": np.concatenate([p.velocities for p in parts]) if parts else np.zeros((0, 3)),
+            "hits": np.concatenate([p.hits for p in parts]) if parts else np.zeros(0, np.int64),
+            "interpolated": np.concatenate([p.interpolated for p in parts]) if parts else np.zeros(0, bool),
+        }
+
+
+def run_tracker(
+    detections: Sequence[Detections], config: TrackerConfig | None = None, *, backend: str = "batched"
+) -> TrackingLog:
+    """Track a whole log offline: the online tracker's outputs plus every later gap fill.
+
+    Args:
+        detections: one Detections per sweep, in time order.
+        config, backend: as for Tracker.
+
+    Returns:
+        TrackingLog with len(detections) sweeps.
+    """
+    tracker = Tracker(config, backend=backend)
+    parts: list[list[SweepTracks]] = []
+    for det in detections:
+        parts.append([tracker.step(det)])
+        for fill in tracker.fills:
+            s = fill.sweep_index
+            parts[s].append(
+                SweepTracks(s, parts[s][0].timestamp_ns, *_fields(fill))
+            )
+    return TrackingLog(tuple(SweepTracks.concatenate(p) for p in parts))
