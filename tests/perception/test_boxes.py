@@ -201,3 +201,26 @@ def test_bad_boxes_raise(bad, field):
         iou_3d(bad, np.zeros((1, 7)))
     with pytest.raises(ValueError, match="differ in shape"):
         paired_iou_3d(np.zeros((2, 7)), np.zeros((3, 7)))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_dense_and_sorted_candidate_searches_agree(seed):
+    from v4c_env.perception import boxes as B
+
+    rng = np.random.default_rng(seed)
+    n, m = 70, 50
+    a = np.column_stack([rng.uniform(1000, 1030, (n, 2)), np.zeros(n), rng.uniform(0.2, 9, (n, 2)),
+                         np.ones(n), rng.uniform(-np.pi, np.pi, n)])
+    b = np.column_stack([rng.uniform(1000, 1030, (m, 2)), np.zeros(m), rng.uniform(0.2, 9, (m, 2)),
+                         np.ones(m), rng.uniform(-np.pi, np.pi, m)])
+    b[:5] = a[:5]  # identical boxes
+    b[5:10, 0] = a[5:10, 0] + 0.5 * np.hypot(a[5:10, 3], a[5:10, 4]) + 0.5 * np.hypot(b[5:10, 3], b[5:10, 4])
+    b[5:10, 1] = a[5:10, 1]  # circumcircles exactly touching
+    ra = 0.5 * np.hypot(a[:, 3], a[:, 4]) + B._INSIDE_EPS
+    rb = 0.5 * np.hypot(b[:, 3], b[:, 4]) + B._INSIDE_EPS
+    ga, gb = rng.integers(0, 4, n), rng.integers(0, 4, m)
+    for groups in ((None, None), (ga, gb)):
+        dense = B._dense_pairs(a, b, ra, rb, *groups)
+        sweep = B._sorted_pairs(a, b, ra, rb, *groups)
+        np.testing.assert_array_equal(dense[0], sweep[0])
+        np.testing.assert_array_equal(dense[1], sweep[1])

@@ -517,3 +517,17 @@ def test_sweep_tracks_concatenate_sorts_by_id():
                       np.zeros((1, 3)), np.array([1]), np.array([False]))
     merged = SweepTracks.concatenate([e, one, two])
     assert merged.track_ids.tolist() == [2, 5] and merged.interpolated.tolist() == [False, True]
+
+
+def test_not_detections_raises():
+    with pytest.raises(ValueError, match="sweep 0 .*expected a Detections"):
+        Tracker().step({"boxes": np.zeros((0, 7))})
+
+
+def test_fill_timestamps_with_short_history():
+    tracker = Tracker(TrackerConfig(history=1))
+    for t in range(5):
+        tracker.step(dets(t, [] if t in (2, 3) else [car(t, 0)], CAR))
+    assert [(f.sweep_index, f.timestamp_ns) for f in tracker.fills] == [
+        (2, T0 + 200_000_000), (3, T0 + 300_000_000)]
+    assert tracker.history().valid.shape == (1, 1)

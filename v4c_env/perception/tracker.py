@@ -24,10 +24,11 @@ Two backends give the same tracks:
 - `"filterpy"`, the reference: one `filterpy.kalman.KalmanFilter` per track and per-class lists, as
   the seed code does.
 - `"batched"` (the default, used by the environment): all tracks of a sweep in stacked numpy arrays,
-  predict and update vectorised over (n, 10, 10) covariances (the update solves the stacked (n, 7, 7)
-  innovation systems), one IoU call over the same-class pairs whose footprints can meet. Per-class
-  association and a single greedy pass over all same-class pairs are the same thing, since classes
-  never compete for a detection.
+  predict and update vectorised over (n, 10, 10) covariances (the gain comes from the stacked
+  (n, 7, 7) innovation covariances, see `kalman_gain`), one IoU call over the same-class pairs whose
+  footprints can meet. Per-class association and a single greedy pass over all same-class pairs are
+  the same thing, since classes never compete for a detection. Outputs equal the reference's to
+  ~1e-13 (the tests hold them to 1e-9 on streams of hundreds of sweeps).
 
 Choices the seed code leaves open, fixed here so both backends agree: a detection's yaw is wrapped to
 [-pi, pi) when it starts a track; ties in IoU go to the lower detection index, then the older track;
@@ -313,6 +314,10 @@ def _validate(detections: Detections, sweep: int, last_timestamp: int | None) ->
     """
     timestamp = getattr(detections, "timestamp_ns", None)
     where = f"tracker sweep {sweep} (timestamp_ns {timestamp})"
+    missing = [f for f in ("boxes", "class_ids", "scores") if not hasattr(detections, f)]
+    if missing:
+        raise ValueError(f"{where}: expected a Detections, got {type(detections).__name__} "
+                         f"without {', '.join(missing)}")
     try:
         timestamp = int(timestamp)
     except (TypeError, ValueError):
@@ -809,7 +814,8 @@ class Tracker:
         self._impl: _Backend = (_BatchedBackend if self.backend == "batched" else _FilterpyBackend)(self.config)
         self._sweep = -1
         self._last_timestamp: int | None = None
-        self._timestamps = np.zeros(self.config.history, dtype=np.int64)
+        # Long enough for the history window and for every sweep a gap fill can reach back to.
+        self._timestamps = np.zeros(max(self.config.history, self.config.max_gap + 1), dtype=np.int64)
         self._last_output = SweepTracks.empty(-1, 0)
         self._fills: tuple[SweepTracks, ...] = ()
 
@@ -846,17 +852,13 @@ class Tracker:
         output, fills = self._impl.step(boxes, class_ids, scores, sweep, timestamp)
         self._sweep = sweep
         self._last_timestamp = timestamp
-        self._timestamps[sweep % self.config.history] = timestamp
+        ring = self._timestamps.shape[0]
+        self._timestamps[sweep % ring] = timestamp
         self._fills = tuple(
-            SweepTracks(f.sweep_index, self._timestamp_of(f.sweep_index), *_fields(f)) for f in fills
+            SweepTracks(f.sweep_index, int(self._timestamps[f.sweep_index % ring]), *_fields(f)) for f in fills
         )
         self._last_output = output
         return output
-
-    def _timestamp_of(self, sweep: int) -> int | None:
-        if self._sweep - sweep < self.config.history:
-            return int(self._timestamps[sweep % self.config.history])
-        return None
 
     def history(self, track_ids: np.ndarray | None = None, horizon: int | None = None) -> TrackHistory:
         """Recent past of live tracks: their output and interpolated boxes over the last `horizon` sweeps.
@@ -880,9 +882,7 @@ class Tracker:
         if unknown.any():
             raise ValueError(f"history: track_ids {track_ids[unknown][:5].tolist()} are not live tracks")
         sweeps = self._sweep - horizon + 1 + np.arange(horizon)
-        timestamps = np.where(
-            sweeps >= 0, self._timestamps[sweeps % self.config.history], 0
-        ).astype(np.int64)
+        timestamps = np.where(sweeps >= 0, self._timestamps[sweeps % self._timestamps.shape[0]], 0)
         return self._impl.history(track_ids, horizon, self._sweep, timestamps)
 
     def state(self) -> TrackerState:
@@ -949,8 +949,5 @@ def run_tracker(
     for det in detections:
         parts.append([tracker.step(det)])
         for fill in tracker.fills:
-            s = fill.sweep_index
-            parts[s].append(
-                SweepTracks(s, parts[s][0].timestamp_ns, *_fields(fill))
-            )
+            parts[fill.sweep_index].append(fill)
     return TrackingLog(tuple(SweepTracks.concatenate(p) for p in parts))
