@@ -531,3 +531,65 @@ def test_fill_timestamps_with_short_history():
     assert [(f.sweep_index, f.timestamp_ns) for f in tracker.fills] == [
         (2, T0 + 200_000_000), (3, T0 + 300_000_000)]
     assert tracker.history().valid.shape == (1, 1)
+
+
+@st.composite
+def tie_heavy_streams(draw):
+    """Short streams on a coarse grid of positions, sizes and headings (seam and flips included), so
+    that exact duplicates, IoU ties and contested matches are common."""
+    sweeps = draw(st.integers(1, 12))
+    out = []
+    for t in range(sweeps):
+        k = draw(st.integers(0, 6))
+        boxes = [
+            [draw(st.sampled_from([0.0, 0.5, 1.0, 3.0])), draw(st.sampled_from([0.0, 0.5, 2.0])), 0.0,
+             draw(st.sampled_from([1.0, 4.0])), draw(st.sampled_from([1.0, 2.0])), 1.5,
+             draw(st.sampled_from([0.0, math.pi / 2, -math.pi, math.pi - 1e-9, 3.0, -2.0]))]
+            for _ in range(k)
+        ]
+        classes = [draw(st.sampled_from([CAR, PED])) for _ in range(k)]
+        scores = [draw(st.sampled_from([0.2, 0.9])) for _ in range(k)]
+        out.append(dets(t, boxes, classes, scores))
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(tie_heavy_streams())
+def test_backends_identical_on_tie_heavy_streams(stream):
+    assert_same_tracks(stream, check_every=1)
+
+
+def _sequential_greedy(iou, det, trk, threshold):
+    order = sorted(range(len(iou)), key=lambda i: (-iou[i], i))
+    taken_d, taken_t, out = set(), set(), []
+    for i in order:
+        if iou[i] >= threshold and det[i] not in taken_d and trk[i] not in taken_t:
+            taken_d.add(det[i])
+            taken_t.add(trk[i])
+            out.append((int(det[i]), int(trk[i])))
+    return sorted(out)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 6), st.integers(0, 6), st.sampled_from([0.05, 0.1, 0.3, 0.5, 0.7, 0.9])),
+                max_size=30, unique_by=lambda p: (p[0], p[1])))
+def test_greedy_match_equals_sequential_greedy(pairs):
+    pairs = sorted(pairs)  # row-major, as the candidate search gives them
+    det = np.array([p[0] for p in pairs], dtype=np.int64)
+    trk = np.array([p[1] for p in pairs], dtype=np.int64)
+    iou = np.array([p[2] for p in pairs], dtype=np.float64)
+    d, t = greedy_match(iou, det, trk, 0.1)
+    assert sorted(zip(d.tolist(), t.tolist())) == _sequential_greedy(iou, det, trk, 0.1)
+
+
+def test_greedy_match_long_chain_uses_sequential_finish():
+    # (d0,t0) 1.0 > (d1,t0) > (d1,t1) > (d2,t1) > ...: every round can take only one pair.
+    n = 30
+    det = np.array([i for k in range(n) for i in (k, k + 1)][: 2 * n - 1], dtype=np.int64)
+    trk = np.array([k for k in range(n) for _ in (0, 1)][: 2 * n - 1], dtype=np.int64)
+    iou = np.linspace(1.0, 0.5, det.size)
+    rows = np.lexsort((trk, det))
+    det, trk, iou = det[rows], trk[rows], iou[rows]
+    d, t = greedy_match(iou, det, trk, 0.1)
+    assert sorted(zip(d.tolist(), t.tolist())) == _sequential_greedy(iou, det, trk, 0.1)
+    assert sorted(zip(d.tolist(), t.tolist())) == [(k, k) for k in range(n)]

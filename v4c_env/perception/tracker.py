@@ -240,9 +240,11 @@ def orientation_correction(theta_pred, theta_obs):
     obs = wrap_angle(theta_obs)
     diff = np.abs(obs - pred)
     flip = (diff > np.pi / 2) & (diff < 3 * np.pi / 2)
-    pred = np.where(flip, wrap_angle(pred + np.pi), pred)
+    if flip.any():
+        pred = np.where(flip, wrap_angle(pred + np.pi), pred)
     seam = np.abs(obs - pred) >= 3 * np.pi / 2
-    pred = np.where(seam, np.where(obs > 0, pred + 2 * np.pi, pred - 2 * np.pi), pred)
+    if seam.any():  # rare: skipping it saves the batched update a few numpy calls
+        pred = np.where(seam, pred + np.where(obs > 0, 2 * np.pi, -2 * np.pi), pred)
     return pred, obs
 
 
@@ -268,21 +270,50 @@ def greedy_match(
         iou, det_index, trk_index = iou[keep], det_index[keep], trk_index[keep]
     order = np.argsort(-iou, kind="stable")
     det_index, trk_index = det_index[order], trk_index[order]
-    # Most sweeps have no contested pair: then every candidate is a match.
-    if det_index.size == 0 or (
-        np.bincount(det_index).max() == 1 and np.bincount(trk_index).max() == 1
-    ):
+    if det_index.size == 0:
         return det_index, trk_index
-    taken_det: set[int] = set()
-    taken_trk: set[int] = set()
+    # Rounds of simultaneous picks: a pair that comes first (in greedy order) among the remaining
+    # pairs of its detection and among those of its track is one the sequential greedy takes too;
+    # take all of them, drop the pairs they block, repeat. Most sweeps need one or two rounds.
+    taken_det = np.zeros(det_index.max() + 1, dtype=bool)
+    taken_trk = np.zeros(trk_index.max() + 1, dtype=bool)
     out_det, out_trk = [], []
-    for d, t in zip(det_index.tolist(), trk_index.tolist()):
-        if d not in taken_det and t not in taken_trk:
-            taken_det.add(d)
-            taken_trk.add(t)
-            out_det.append(d)
-            out_trk.append(t)
-    return np.asarray(out_det, dtype=np.int64), np.asarray(out_trk, dtype=np.int64)
+    for _ in range(_GREEDY_ROUNDS):
+        pick = _first_occurrence(det_index, taken_det.size) & _first_occurrence(trk_index, taken_trk.size)
+        out_det.append(det_index[pick])
+        out_trk.append(trk_index[pick])
+        if pick.all():
+            break
+        taken_det[det_index[pick]] = True
+        taken_trk[trk_index[pick]] = True
+        free = ~(taken_det[det_index] | taken_trk[trk_index])
+        det_index, trk_index = det_index[free], trk_index[free]
+        if not det_index.size:
+            break
+    else:
+        # Long chains of contested pairs: finish sequentially, as the seed code does.
+        taken_d, taken_t = set(), set()
+        rest_det, rest_trk = [], []
+        for d, t in zip(det_index.tolist(), trk_index.tolist()):
+            if d not in taken_d and t not in taken_t:
+                taken_d.add(d)
+                taken_t.add(t)
+                rest_det.append(d)
+                rest_trk.append(t)
+        out_det.append(np.asarray(rest_det, dtype=np.int64))
+        out_trk.append(np.asarray(rest_trk, dtype=np.int64))
+    return np.concatenate(out_det), np.concatenate(out_trk)
+
+
+_GREEDY_ROUNDS = 8
+
+
+def _first_occurrence(values: np.ndarray, size: int) -> np.ndarray:
+    """(P,) bool: True where values[i] appears for the first time in `values` (non-negative ints < size)."""
+    position = np.arange(values.size)
+    first = np.full(size, values.size)
+    np.minimum.at(first, values, position)
+    return first[values] == position
 
 
 def kalman_gain(pht: np.ndarray, S: np.ndarray) -> np.ndarray:

@@ -112,15 +112,18 @@ def detection_stream(
     return stream
 
 
-def _time(stream: list[Detections], backend: str, passes: int) -> tuple[float, list]:
-    best = np.inf
+def _time(stream: list[Detections], backend: str, passes: int) -> tuple[float, float, list]:
+    """(best wall seconds, CPU seconds of that pass, outputs of the last pass)."""
+    best, best_cpu = np.inf, np.inf
     outputs = []
     for _ in range(passes):
         tracker = Tracker(backend=backend)
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         outputs = [tracker.step(d) for d in stream]
-        best = min(best, time.perf_counter() - start)
-    return best, outputs
+        wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
+        if wall < best:
+            best, best_cpu = wall, cpu
+    return best, best_cpu, outputs
 
 
 def run(num_sweeps: int = NUM_SWEEPS, batched_passes: int = 5) -> dict:
@@ -134,14 +137,18 @@ def run(num_sweeps: int = NUM_SWEEPS, batched_passes: int = 5) -> dict:
     stream = detection_stream(num_sweeps)
     boxes_per_sweep = float(np.mean([len(d) for d in stream]))
     classes = sorted({CATEGORIES[c] for d in stream for c in np.unique(d.class_ids)})
-    t_batched, out_batched = _time(stream, "batched", batched_passes)
-    t_filterpy, out_filterpy = _time(stream, "filterpy", 1)
+    t_batched, cpu_batched, out_batched = _time(stream, "batched", batched_passes)
+    t_filterpy, cpu_filterpy, out_filterpy = _time(stream, "filterpy", 1)
     same = all(
         np.array_equal(a.track_ids, b.track_ids) and np.allclose(a.boxes, b.boxes, rtol=0, atol=1e-9)
         for a, b in zip(out_batched, out_filterpy)
     )
     fps_batched = num_sweeps / t_batched
     fps_filterpy = num_sweeps / t_filterpy
+    # Frames per CPU-second: the speed on one core of its own, which the wall figure only shows
+    # on an otherwise idle machine.
+    cpu_fps_batched = num_sweeps / cpu_batched
+    cpu_fps_filterpy = num_sweeps / cpu_filterpy
     return {
         "stream": {
             "sweeps": num_sweeps,
@@ -149,13 +156,22 @@ def run(num_sweeps: int = NUM_SWEEPS, batched_passes: int = 5) -> dict:
             "tracks_out_per_sweep": float(np.mean([len(o) for o in out_batched])),
             "classes": len(classes),
         },
-        "batched": {"fps": fps_batched, "ms_per_sweep": 1000.0 * t_batched / num_sweeps,
-                    "passes": batched_passes},
-        "filterpy": {"fps": fps_filterpy, "ms_per_sweep": 1000.0 * t_filterpy / num_sweeps, "passes": 1},
+        # cpu_cores_used = CPU time / wall time: about 1 means the run stayed on one core (no
+        # BLAS threads), below 1 means the machine's other load took the core away at times.
+        "batched": {"fps": fps_batched, "fps_per_cpu_second": cpu_fps_batched,
+                    "ms_per_sweep": 1000.0 * t_batched / num_sweeps,
+                    "cpu_cores_used": cpu_batched / t_batched, "passes": batched_passes},
+        "filterpy": {"fps": fps_filterpy, "fps_per_cpu_second": cpu_fps_filterpy,
+                     "ms_per_sweep": 1000.0 * t_filterpy / num_sweeps,
+                     "cpu_cores_used": cpu_filterpy / t_filterpy, "passes": 1},
         "ratio_batched_over_filterpy": fps_batched / fps_filterpy,
+        "ratio_per_cpu_second": cpu_fps_batched / cpu_fps_filterpy,
         "same_tracks": bool(same),
         "target_fps": 1000.0,
         "meets_target": bool(fps_batched >= 1000.0),
+        "meets_target_per_cpu_second": bool(cpu_fps_batched >= 1000.0),
+        # Below ~0.9 the machine was busy with other work and the wall figures understate the speed.
+        "contended": bool(min(cpu_batched / t_batched, cpu_filterpy / t_filterpy) < 0.9),
         "reference_fps": {"seed_public_ab3dmot": SEED_PUBLIC_FPS, "official_ab3dmot": OFFICIAL_AB3DMOT_FPS},
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "python": platform.python_version(),
@@ -165,16 +181,23 @@ def run(num_sweeps: int = NUM_SWEEPS, batched_passes: int = 5) -> dict:
 
 def format_table(result: dict) -> str:
     s = result["stream"]
+    b, f = result["batched"], result["filterpy"]
     rows = [
         f"AB3DMOT tracker, {s['sweeps']} sweeps, {s['boxes_per_sweep']:.1f} boxes/sweep, "
         f"{s['classes']} classes, {s['tracks_out_per_sweep']:.1f} tracks out/sweep",
-        f"{'backend':<28}{'frames/s':>12}{'ms/sweep':>12}",
-        f"{'batched (numpy)':<28}{result['batched']['fps']:>12.1f}{result['batched']['ms_per_sweep']:>12.3f}",
-        f"{'filterpy (reference)':<28}{result['filterpy']['fps']:>12.1f}{result['filterpy']['ms_per_sweep']:>12.3f}",
-        f"{'seed public AB3DMOT (paper)':<28}{result['reference_fps']['seed_public_ab3dmot']:>12.1f}{'':>12}",
-        f"{'official AB3DMOT (paper)':<28}{result['reference_fps']['official_ab3dmot']:>12.1f}{'':>12}",
-        f"ratio batched / filterpy: {result['ratio_batched_over_filterpy']:.1f}x; "
-        f"same tracks: {'yes' if result['same_tracks'] else 'NO'}; "
-        f"target >= {result['target_fps']:.0f} frames/s: {'met' if result['meets_target'] else 'NOT met'}",
+        f"{'backend':<28}{'frames/s':>10}{'frames/cpu-s':>14}{'ms/sweep':>10}{'cores':>7}",
+        f"{'batched (numpy)':<28}{b['fps']:>10.1f}{b['fps_per_cpu_second']:>14.1f}"
+        f"{b['ms_per_sweep']:>10.3f}{b['cpu_cores_used']:>7.2f}",
+        f"{'filterpy (reference)':<28}{f['fps']:>10.1f}{f['fps_per_cpu_second']:>14.1f}"
+        f"{f['ms_per_sweep']:>10.3f}{f['cpu_cores_used']:>7.2f}",
+        f"{'seed public AB3DMOT (paper)':<28}{result['reference_fps']['seed_public_ab3dmot']:>10.1f}",
+        f"{'official AB3DMOT (paper)':<28}{result['reference_fps']['official_ab3dmot']:>10.1f}",
+        f"ratio batched / filterpy: {result['ratio_batched_over_filterpy']:.1f}x wall, "
+        f"{result['ratio_per_cpu_second']:.1f}x per cpu-second; "
+        f"same tracks: {'yes' if result['same_tracks'] else 'NO'}",
+        f"target >= {result['target_fps']:.0f} frames/s on one core: "
+        f"wall {'met' if result['meets_target'] else 'NOT met'}, "
+        f"per cpu-second {'met' if result['meets_target_per_cpu_second'] else 'NOT met'}"
+        + ("  (machine busy with other work: cores < 0.9, wall figures understate)" if result["contended"] else ""),
     ]
     return "\n".join(rows)
