@@ -1,0 +1,432 @@
+"""The detector error model: from a Scene's ground truth, the detections of the seed's ensemble, per sweep.
+
+Each of the `PerceptionConfig.models` (by default the seed's three BEVFusion-L detectors: 54 m grid,
+75 m grid, 54 m grid with richer features) is simulated from the ground truth, then their boxes are
+merged per sweep by the seed's greedy confidence-weighted ensembling (`ensemble.ensemble`), which
+keeps duplicates.
+
+Error mechanisms of one simulated detector, per ground-truth object and sweep:
+
+- Field of view: nothing outside the model's square bird's-eye-view grid (ego frame) is detected.
+- Misses: detection probability is a logistic of the LiDAR points on the object (`visibility`, so
+  occlusion and range act through it), the range and the class (rare classes are missed more);
+  objects with no point are found only rarely, objects in crowds (other objects within 1.5 m) less. Whether an object is found is decided by a latent
+  AR(1) process per object (a Gaussian copula with the probability as marginal), part of it shared
+  by the models, so an object lost in one sweep stays lost for a few and tends to be lost by all.
+- Localisation: centre, size and yaw errors are AR(1) processes per object (correlated in time),
+  with standard deviations growing with range and with fewer points; headings of classes without a
+  visible front (cones, bollards, pedestrians) are noisier.
+- Yaw flips by pi and class confusion (within groups of similar classes, rare ones more often) are
+  two-state Markov chains per object, so they last a few sweeps.
+- False positives: clutter (static hallucinations that live a few sweeps, uniform over the grid's
+  area, hence more at range) and ghosts (an extra box near a detected object, more at range), both
+  scored below true positives.
+- Scores rank like a real detector's: a logistic of visibility, range and the box's own error.
+
+All randomness comes from the numpy Generator passed in, in a fixed order: the same seed gives the
+same detections.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.special import expit, ndtr
+
+from v4c_env.perception.config import (
+    CLASS_CONFUSION_WEIGHT_BY_ID,
+    CLASS_DETECTION_LOGIT_BY_ID,
+    CLASS_MEAN_SIZE_BY_ID,
+    CLASS_YAW_AMBIGUITY_BY_ID,
+    CLUTTER_CLASS_PROB,
+    CONFUSION_PARTNERS,
+    DetectorModel,
+    PerceptionConfig,
+)
+from v4c_env.perception.detections import Detections
+from v4c_env.perception.ensemble import ensemble
+from v4c_env.scene import Scene, wrap_angle
+from v4c_env.taxonomy import NUM_CLASSES
+
+# Probability that a live clutter object is output in a given sweep of its life.
+_CLUTTER_EMISSION_PROB = 0.85
+# Clutter closer than this to the ego is implausible (the ego's own returns are removed).
+_CLUTTER_MIN_RANGE_M = 3.0
+# Objects closer than this to one another are told apart less reliably (merged or missed).
+_CROWD_RADIUS_M = 1.5
+# Ghosts keep their object's class with this probability, else take a confusable class.
+_GHOST_SAME_CLASS_PROB = 0.7
+
+
+def validate_scene(scene: Scene) -> None:
+    """Check the ground truth the detector reads; a ValueError names the field, sweep and track.
+
+    Scenes validate themselves when built, but their arrays stay writable, so the detector checks
+    again what it uses: finite valid boxes with positive sizes, known class ids, finite ego poses.
+    """
+    if not isinstance(scene, Scene):
+        raise ValueError(f"detect_scene expects a Scene, got {type(scene).__name__}")
+    valid = scene.valid
+    if scene.class_ids.size:
+        bad = (scene.class_ids < 0) | (scene.class_ids >= NUM_CLASSES)
+        if bad.any():
+            n = int(np.flatnonzero(bad)[0])
+            sweeps = np.flatnonzero(valid[:, n])
+            where = f"sweep {int(sweeps[0])}" if sweeps.size else "no sweep"
+            raise ValueError(
+                f"scene {scene.scene_id}: Scene.class_ids[{n}] = {int(scene.class_ids[n])} is not a class id "
+                f"0..{NUM_CLASSES - 1} (track {scene.track_ids[n]}, first at {where})"
+            )
+    for field, test in (
+        ("boxes", lambda a: ~np.isfinite(a).all(axis=-1)),
+        ("velocities", lambda a: ~np.isfinite(a).all(axis=-1)),
+    ):
+        bad = test(getattr(scene, field)) & valid
+        if bad.any():
+            t, n = (int(v) for v in np.argwhere(bad)[0])
+            raise ValueError(
+                f"scene {scene.scene_id}: Scene.{field} at sweep {t}, track {n} ({scene.track_ids[n]}) "
+                f"contains NaN or infinity"
+            )
+    bad = (scene.boxes[..., 3:6] <= 0).any(axis=-1) & valid
+    if bad.any():
+        t, n = (int(v) for v in np.argwhere(bad)[0])
+        raise ValueError(
+            f"scene {scene.scene_id}: Scene.boxes at sweep {t}, track {n} ({scene.track_ids[n]}) has a "
+            f"non-positive size {scene.boxes[t, n, 3:6].tolist()}"
+        )
+    for field in ("ego_translation", "ego_rotation"):
+        array = getattr(scene, field).reshape(scene.num_sweeps, -1)
+        bad = ~np.isfinite(array).all(axis=1)
+        if bad.any():
+            raise ValueError(
+                f"scene {scene.scene_id}: Scene.{field} at sweep {int(np.flatnonzero(bad)[0])} contains NaN "
+                f"or infinity"
+            )
+    if (scene.visibility[valid] < 0).any():
+        t, n = (int(v) for v in np.argwhere((scene.visibility < 0) & valid)[0])
+        raise ValueError(f"scene {scene.scene_id}: Scene.visibility at sweep {t}, track {n} is negative")
+
+
+def oracle_detections(scene: Scene) -> list[Detections]:
+    """Ground truth as detections: per sweep, the annotated boxes with at least one point, score 1."""
+    out = []
+    for t in range(scene.num_sweeps):
+        idx = np.flatnonzero(scene.valid[t] & (scene.visibility[t] > 0))
+        out.append(
+            Detections(
+                int(scene.timestamps_ns[t]),
+                scene.boxes[t, idx].copy(),
+                scene.class_ids[idx].astype(np.int16),
+                np.ones(len(idx)),
+                idx.astype(np.int32),
+            )
+        )
+    return out
+
+
+def detect_scene(
+    scene: Scene, config: PerceptionConfig, rng: np.random.Generator
+) -> list[Detections]:
+    """The ensembled detections of every sweep of `scene`.
+
+    Args:
+        scene: ground truth (city frame).
+        config: the perception parameters (`PerceptionConfig.preset(...)`).
+        rng: the only source of randomness; the same state gives the same detections.
+
+    Returns:
+        num_sweeps Detections, in the city frame, each ordered by decreasing score; `gt_index` is the
+        Scene track a box came from (its reference's, after ensembling), -1 for clutter.
+
+    Raises:
+        ValueError: the scene holds NaN/infinite or non-positive-size valid boxes or unknown class
+            ids (the message names the field, sweep and track), or `config` is not a PerceptionConfig.
+    """
+    if not isinstance(config, PerceptionConfig):
+        raise ValueError(f"config must be a PerceptionConfig, got {type(config).__name__}")
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    validate_scene(scene)
+    if config.oracle:
+        return oracle_detections(scene)
+
+    geometry = _Geometry(scene)
+    shared = _ar1(rng, (scene.num_sweeps, scene.num_tracks), config.miss_correlation)
+    per_model = [simulate_model(scene, config, model, rng, shared, geometry) for model in config.models]
+
+    out = []
+    for t in range(scene.num_sweeps):
+        parts = [m[t] for m in per_model]
+        boxes = np.concatenate([p[0] for p in parts])
+        classes = np.concatenate([p[1] for p in parts])
+        scores = np.concatenate([p[2] for p in parts])
+        gt = np.concatenate([p[3] for p in parts])
+        merged = ensemble(boxes, classes, scores, config.ensemble_radius_m, gt)
+        out.append(Detections(int(scene.timestamps_ns[t]), *merged))
+    return out
+
+
+class _Geometry:
+    """Per sweep and track: ego-frame centres (T, N, 3), 2-D range (T, N), LiDAR points (T, N),
+    neighbours (T, N): other annotated objects within `_CROWD_RADIUS_M` (crowds, bike racks)."""
+
+    def __init__(self, scene: Scene) -> None:
+        rel = scene.boxes[..., :3] - scene.ego_translation[:, None, :]
+        # city_R_ego^T maps city offsets into the ego frame.
+        self.ego_xyz = np.einsum("tji,tnj->tni", scene.ego_rotation, rel)
+        # Padding rows hold zeros, i.e. the city origin, kilometres away: keep their range at 0.
+        self.range = np.where(scene.valid, np.linalg.norm(rel[..., :2], axis=-1), 0.0)
+        self.points = np.where(scene.valid, scene.visibility, 0).astype(np.float64)
+        self.neighbours = np.zeros(scene.valid.shape)
+        for t in range(scene.num_sweeps):
+            idx = np.flatnonzero(scene.valid[t])
+            if len(idx) > 1:
+                xy = scene.boxes[t, idx, :2]
+                counts = cKDTree(xy).query_ball_point(xy, r=_CROWD_RADIUS_M, return_length=True)
+                self.neighbours[t, idx] = counts - 1
+
+
+def _ar1(rng: np.random.Generator, shape: tuple, rho: float) -> np.ndarray:
+    """A stationary unit-variance AR(1) process along axis 0 of `shape`."""
+    eps = rng.standard_normal(shape)
+    out = np.empty(shape)
+    out[0] = eps[0]
+    innovation = np.sqrt(1.0 - rho * rho)
+    for t in range(1, shape[0]):
+        out[t] = rho * out[t - 1] + innovation * eps[t]
+    return out
+
+
+def _markov(rng: np.random.Generator, shape: tuple, p_on: np.ndarray, p_off: float) -> np.ndarray:
+    """(T, N) bool two-state chains along axis 0, started from their stationary law.
+
+    p_on: per-sweep probability of switching on, broadcastable to (T, N); p_off: of switching off.
+    """
+    p_on = np.broadcast_to(np.clip(p_on, 0.0, 1.0), shape)
+    u = rng.random(shape)
+    state = np.empty(shape, dtype=bool)
+    denom = p_on[0] + p_off
+    stationary = np.divide(p_on[0], denom, out=np.zeros(shape[1:]), where=denom > 0)
+    state[0] = u[0] < stationary
+    for t in range(1, shape[0]):
+        state[t] = np.where(state[t - 1], u[t] >= p_off, u[t] < p_on[t])
+    return state
+
+
+def detection_probability(
+    config: PerceptionConfig,
+    model: DetectorModel,
+    class_ids: np.ndarray,
+    points: np.ndarray,
+    range_m: np.ndarray,
+    neighbours: np.ndarray | float = 0.0,
+) -> np.ndarray:
+    """Probability that `model` finds an object in its grid, broadcast over (…) arrays.
+
+    logit = base + class + visibility_gain * log1p(points) - range_gain * (range / 50) ** range_power
+    - crowding_gain * log1p(neighbours) + model bonus;
+    objects with no point get `hidden_detection_prob` times that; then the odds of a miss are
+    multiplied by `miss_rate * noise_level`.
+    """
+    logit = (
+        config.detection_logit_base
+        + CLASS_DETECTION_LOGIT_BY_ID[class_ids]
+        + config.visibility_gain * np.log1p(points)
+        - config.range_gain * (range_m / 50.0) ** config.range_power
+        - config.crowding_gain * np.log1p(neighbours)
+        + model.logit_bonus
+    )
+    p = expit(logit)
+    p = np.where(points > 0, p, p * config.hidden_detection_prob)
+    k = config.effective_miss_odds
+    denom = p + k * (1.0 - p)
+    return np.divide(p, denom, out=np.zeros_like(p), where=denom > 0)
+
+
+def simulate_model(
+    scene: Scene,
+    config: PerceptionConfig,
+    model: DetectorModel,
+    rng: np.random.Generator,
+    shared_latent: np.ndarray,
+    geometry: _Geometry | None = None,
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """One detector's raw output (before ensembling), per sweep.
+
+    Args:
+        shared_latent: (num_sweeps, num_tracks) the AR(1) miss latent the models share.
+
+    Returns:
+        num_sweeps tuples (boxes (K, 7), class_ids (K,) int16, scores (K,), gt_index (K,) int32).
+    """
+    geometry = geometry or _Geometry(scene)
+    T, N = scene.num_sweeps, scene.num_tracks
+    cls = scene.class_ids.astype(np.int64)
+    r, points = geometry.range, geometry.points
+    # Range enters every error term as (r / 50 m) ** range_power.
+    far = (r / 50.0) ** config.range_power
+    loc = config.effective_localization * model.localization_scale
+    fp = config.effective_false_positives * model.false_positive_scale
+    nl = config.noise_level
+
+    # --- misses -----------------------------------------------------------------------------
+    in_grid = (
+        scene.valid
+        & (np.abs(geometry.ego_xyz[..., 0]) < model.range_m)
+        & (np.abs(geometry.ego_xyz[..., 1]) < model.range_m)
+    )
+    p_detect = detection_probability(config, model, cls[None, :], points, r, geometry.neighbours)
+    own = _ar1(rng, (T, N), config.miss_correlation)
+    share = config.model_miss_share
+    latent = np.sqrt(share) * shared_latent + np.sqrt(1.0 - share) * own
+    detected = in_grid & (ndtr(latent) < p_detect)
+
+    # --- localisation -----------------------------------------------------------------------
+    sparse = 1.0 / np.sqrt(1.0 + points)
+    sigma_c = loc * (
+        config.centre_sigma_m + config.centre_sigma_per_50m * far + config.centre_sigma_sparse_m * sparse
+    )
+    e_centre = _ar1(rng, (T, N, 3), config.localization_correlation)
+    e_size = _ar1(rng, (T, N, 3), config.localization_correlation)
+    e_yaw = _ar1(rng, (T, N), config.localization_correlation)
+    yaw_true = scene.boxes[..., 6]
+    # Boxes are less certain along their length than across it.
+    along = 1.25 * sigma_c * e_centre[..., 0]
+    across = 0.7 * sigma_c * e_centre[..., 1]
+    c, s = np.cos(yaw_true), np.sin(yaw_true)
+    centre = scene.boxes[..., :3].copy()
+    centre[..., 0] += c * along - s * across
+    centre[..., 1] += s * along + c * across
+    centre[..., 2] += 0.5 * sigma_c * e_centre[..., 2]
+    size_sigma = loc * config.size_sigma_log * (1.0 + far + sparse)
+    size = scene.boxes[..., 3:6] * np.exp(size_sigma[..., None] * e_size)
+    sigma_yaw = (
+        loc
+        * (config.yaw_sigma_rad + config.yaw_sigma_per_50m * far + config.yaw_sigma_sparse_rad * sparse)
+        * CLASS_YAW_AMBIGUITY_BY_ID[cls][None, :]
+    )
+    # Sparse objects show no clear front or back: flips start more often with fewer points.
+    flipped = _markov(rng, (T, N), config.yaw_flip_rate * nl * (1.0 + 3.0 * sparse), config.yaw_flip_exit)
+    yaw = wrap_angle(yaw_true + sigma_yaw * e_yaw + np.pi * flipped)
+
+    # --- classification ---------------------------------------------------------------------
+    has_partner = np.array([len(CONFUSION_PARTNERS[k]) > 0 for k in cls], dtype=bool)
+    p_confuse = config.confusion_rate * nl * CLASS_CONFUSION_WEIGHT_BY_ID[cls] * has_partner
+    confused = _markov(rng, (T, N), p_confuse[None, :], config.confusion_exit)
+    pick = rng.random(N)
+    alternative = np.array(
+        [
+            CONFUSION_PARTNERS[k][int(u * len(CONFUSION_PARTNERS[k]))] if len(CONFUSION_PARTNERS[k]) else k
+            for k, u in zip(cls, pick)
+        ],
+        dtype=np.int64,
+    )
+    label = np.where(confused, alternative[None, :], cls[None, :])
+
+    # --- scores -----------------------------------------------------------------------------
+    error = np.sqrt(np.mean(e_centre**2, axis=-1))
+    score_logit = (
+        config.score_logit_base
+        + config.score_visibility_gain * np.log1p(points)
+        - config.score_range_gain * far
+        - config.score_error_gain * error
+        + 0.5 * CLASS_DETECTION_LOGIT_BY_ID[cls][None, :]
+        - 0.5 * confused
+        + model.score_bias
+        + config.score_noise * rng.standard_normal((T, N))
+    )
+    score = expit(score_logit)
+
+    # --- ghosts -----------------------------------------------------------------------------
+    p_ghost = np.clip(config.ghost_rate * fp * (1.0 + far), 0.0, 1.0)
+    ghost = detected & (rng.random((T, N)) < p_ghost)
+    ghost_offset = rng.normal(0.0, config.ghost_offset_m, (T, N, 2))
+    ghost_scale = rng.uniform(*config.ghost_score_factor, (T, N))
+    ghost_same = rng.random((T, N)) < _GHOST_SAME_CLASS_PROB
+    ghost_size = np.exp(rng.normal(0.0, 0.1, (T, N, 3)))
+    ghost_flip = rng.random((T, N)) < 0.2
+
+    clutter = _clutter(scene, config, model, rng, fp)
+
+    out = []
+    for t in range(T):
+        idx = np.flatnonzero(detected[t])
+        boxes = np.concatenate([centre[t, idx], size[t, idx], yaw[t, idx, None]], axis=1)
+        g = np.flatnonzero(ghost[t])
+        ghost_boxes = np.concatenate(
+            [
+                centre[t, g] + np.pad(ghost_offset[t, g], ((0, 0), (0, 1))),
+                size[t, g] * ghost_size[t, g],
+                wrap_angle(yaw[t, g] + np.pi * ghost_flip[t, g])[:, None],
+            ],
+            axis=1,
+        )
+        ghost_labels = np.where(ghost_same[t, g], label[t, g], alternative[g])
+        cb, cc, cs = clutter[t]
+        out.append(
+            (
+                np.concatenate([boxes, ghost_boxes, cb]),
+                np.concatenate([label[t, idx], ghost_labels, cc]).astype(np.int16),
+                np.concatenate([score[t, idx], score[t, g] * ghost_scale[t, g], cs]),
+                np.concatenate([idx, g, np.full(len(cs), -1)]).astype(np.int32),
+            )
+        )
+    return out
+
+
+def _clutter(
+    scene: Scene, config: PerceptionConfig, model: DetectorModel, rng: np.random.Generator, fp: float
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Clutter false positives of one model per sweep: static objects born at a Poisson rate
+    proportional to the grid's area, uniform over it (so most lie at range), living a geometric
+    number of sweeps. Returns per sweep (boxes (K, 7), class_ids (K,), scores (K,))."""
+    T = scene.num_sweeps
+    rate = config.clutter_per_sweep * fp * (model.range_m / 54.0) ** 2
+    death = 1.0 / config.clutter_lifetime_sweeps
+    alive_boxes = np.zeros((0, 7))
+    alive_cls = np.zeros(0, dtype=np.int64)
+    alive_logit = np.zeros(0)
+    out = []
+    for t in range(T):
+        if len(alive_cls):
+            keep = rng.random(len(alive_cls)) >= death
+            alive_boxes, alive_cls, alive_logit = alive_boxes[keep], alive_cls[keep], alive_logit[keep]
+        births = rng.poisson(rate)
+        if births:
+            xy_ego = _clutter_positions(rng, births, model.range_m, config.clutter_range_power)
+            near = np.linalg.norm(xy_ego, axis=1) < _CLUTTER_MIN_RANGE_M
+            xy_ego[near] = np.sign(xy_ego[near] + 1e-9) * _CLUTTER_MIN_RANGE_M
+            cls = rng.choice(NUM_CLASSES, size=births, p=CLUTTER_CLASS_PROB)
+            size = CLASS_MEAN_SIZE_BY_ID[cls] * np.exp(rng.normal(0.0, 0.15, (births, 3)))
+            ego = np.concatenate([xy_ego, (size[:, 2:3] / 2.0) - 0.3], axis=1)
+            xyz = ego @ scene.ego_rotation[t].T + scene.ego_translation[t]
+            yaw = rng.uniform(-np.pi, np.pi, births)
+            new = np.concatenate([xyz, size, yaw[:, None]], axis=1)
+            alive_boxes = np.concatenate([alive_boxes, new])
+            alive_cls = np.concatenate([alive_cls, cls])
+            alive_logit = np.concatenate(
+                [alive_logit, config.clutter_score_logit + 0.7 * rng.standard_normal(births)]
+            )
+        shown = rng.random(len(alive_cls)) < _CLUTTER_EMISSION_PROB
+        jitter = rng.normal(0.0, 0.1, (len(alive_cls), 2))
+        boxes = alive_boxes.copy()
+        boxes[:, :2] += jitter
+        scores = expit(alive_logit + 0.3 * rng.standard_normal(len(alive_cls)) + model.score_bias)
+        out.append((boxes[shown], alive_cls[shown].astype(np.int16), scores[shown]))
+    return out
+
+
+def _clutter_positions(rng: np.random.Generator, count: int, half_side: float, power: float) -> np.ndarray:
+    """(count, 2) ego-frame positions in the square grid, with density proportional to
+    (max(|x|, |y|) / half_side) ** power (0: uniform over the area)."""
+    # The Chebyshev radius u (in half-sides) of a point uniform over the square has density 2u on
+    # [0, 1]; weighting by u ** power makes it proportional to u ** (power + 1), whose inverse CDF is
+    # V ** (1 / (power + 2)). Given u, the point is uniform on the square ring of that radius.
+    u = rng.random(count) ** (1.0 / (power + 2.0))
+    side = rng.integers(0, 4, count)
+    along = rng.uniform(-1.0, 1.0, count) * u
+    ring = np.where(side % 2 == 0, u, -u)
+    x = np.where(side < 2, ring, along)
+    y = np.where(side < 2, along, ring)
+    return np.stack([x, y], axis=1) * half_side
