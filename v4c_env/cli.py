@@ -64,11 +64,70 @@ def _add_perf(sub) -> None:
     p.set_defaults(run=_perf)
 
 
+def _evaluate(args) -> None:
+    from v4c_env.metrics.forecasting import evaluate, format_table, load_pickle
+
+    predictions = load_pickle(args.predictions, "predictions")
+    ground_truth = load_pickle(args.ground_truth, "ground truth")
+    result = evaluate(
+        predictions, ground_truth, top_k=args.top_k, max_range_m=args.max_range_m, compat=args.compat
+    )
+    print(_dump_json(result.to_dict()) if args.json else format_table(result))
+
+
+def _add_evaluate(sub) -> None:
+    p = sub.add_parser("evaluate", help="AV2 end-to-end forecasting metric (mAP_f, ADE, FDE) of official pickles")
+    p.add_argument("--predictions", required=True, metavar="P.pkl", help="{log_id: {timestamp_ns: [agent, ...]}}")
+    p.add_argument("--ground-truth", required=True, metavar="GT.pkl", help="{log_id: [frame, ...]} (v4c make-ground-truth)")
+    p.add_argument("--top-k", type=int, default=5, help="1 or 5 (default 5)")
+    p.add_argument("--max-range-m", type=float, default=50, help="evaluation range in metres (default 50)")
+    p.add_argument("--compat", choices=("av2", "fixed"), default="av2", help="official figures or quirks fixed")
+    p.add_argument("--json", action="store_true", help="print one JSON object (NaN as null)")
+    p.set_defaults(run=_evaluate)
+
+
+def _make_ground_truth(args) -> None:
+    from v4c_env.metrics.ground_truth import write_ground_truth
+
+    info = write_ground_truth(args.av2, args.out)
+    print(f"wrote {info['out']}: {info['logs']} logs, {info['frames']} frames, {info['boxes']} boxes")
+
+
+def _add_make_ground_truth(sub) -> None:
+    p = sub.add_parser("make-ground-truth", help="official-format forecasting ground truth of AV2 logs")
+    p.add_argument("--av2", required=True, metavar="DIR", help="an AV2 log directory or a folder of them")
+    p.add_argument("--out", required=True, metavar="GT.pkl", help="output pickle")
+    p.set_defaults(run=_make_ground_truth)
+
+
+def _perception_report(args) -> None:
+    from v4c_env.perception.report import format_table, run_report
+
+    report = run_report(args.av2, args.presets, args.scenes, args.seed)
+    print(_dump_json(report) if args.json else format_table(report))
+
+
+def _add_perception_report(sub) -> None:
+    p = sub.add_parser(
+        "perception-report",
+        help="CDS, AP (150 m) and HOTA, MOTA, ID switches (50 m) of each perception preset, official evaluators",
+    )
+    p.add_argument("--av2", metavar="DIR", help="also run on every AV2 log under DIR")
+    p.add_argument("--presets", metavar="P,...", help="comma-separated presets (default: all)")
+    p.add_argument("--scenes", type=int, default=10, help="synthetic val scenes (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="perception seed (default 0)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(run=_perception_report)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="v4c", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_world_stats(sub)
     _add_perf(sub)
+    _add_evaluate(sub)
+    _add_make_ground_truth(sub)
+    _add_perception_report(sub)
     return parser
 
 
