@@ -300,3 +300,33 @@ def test_empty_map_and_no_map():
     env = gym.make("V4CForecast-v0", scenes=[bare])
     obs, _ = env.reset(seed=0)
     assert not obs["map_mask"].any()
+
+
+def test_episode_metrics_equal_v4c_evaluate_on_pickles(tmp_path):
+    import json
+
+    from v4c_env.cli import main
+    from v4c_env.metrics.ground_truth import official_ground_truth
+
+    env = gym.make("V4CForecast-v0", **SMALL)
+    _, _, infos = run_episode(env, ConstantVelocityForecaster(noise_m=0.5, seed=0), seed=5)
+    inner = env.unwrapped
+    with open(tmp_path / "P.pkl", "wb") as f:
+        pickle.dump(inner.official_predictions(), f)
+    with open(tmp_path / "GT.pkl", "wb") as f:
+        pickle.dump(official_ground_truth([inner.scene]), f)
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main(["evaluate", "--predictions", str(tmp_path / "P.pkl"), "--ground-truth",
+                     str(tmp_path / "GT.pkl"), "--json"])  # fmt: skip
+    assert code == 0
+    summary = json.loads(out.getvalue())["summary"]
+    ours = infos[-1]["episode_metrics"]
+    nan_as_none = lambda x: None if x != x else x  # noqa: E731
+    assert nan_as_none(ours["mAP_F"]) == summary["mean_mAP_F"]
+    assert nan_as_none(ours["non_linear_mAP_F"]) == summary["per_profile"]["non-linear"]["mAP_F"]
+    assert nan_as_none(ours["ADE"]) == summary["mean_ADE"]
+    assert nan_as_none(ours["FDE"]) == summary["mean_FDE"]

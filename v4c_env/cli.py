@@ -46,7 +46,7 @@ def _add_world_stats(sub) -> None:
     p.set_defaults(run=_world_stats)
 
 
-PERF_BENCHMARKS = ("metrics", "tracker")
+PERF_BENCHMARKS = ("metrics", "tracker", "env")
 
 
 def _perf(args) -> None:

@@ -279,8 +279,8 @@ class V4CForecastEnv(gym.Env):
         self._episode_predictions.append(predictions)
         frame_gt = GroundTruthAgents.from_forecast_frames(self._frames, self._scene.class_ids, [self._frame])
         frame_pred = dataclasses.replace(predictions, frame=np.zeros(len(predictions), dtype=np.int64))
-        frame_result = self._evaluate(frame_pred, frame_gt)
-        reward = self._reward(frame_result)
+        frame_summary = self._evaluate(frame_pred, frame_gt).summary
+        reward = self._reward(frame_summary)
 
         self._frame += 1
         terminated = self._frame > self._last_frame
@@ -288,14 +288,14 @@ class V4CForecastEnv(gym.Env):
             self._advance_to(self._frame * FRAME_STRIDE)
         obs = self._observe()
         info = self._info()
-        info["frame_metrics"] = _headline(frame_result)
+        info["frame_metrics"] = _headline(frame_summary)
         if terminated:
             info["episode_metrics"] = self.episode_metrics()
         return obs, float(reward), terminated, False, info
 
     def episode_metrics(self) -> dict:
         """mAP_f, non-linear mAP_f, ADE and FDE of the episode's forecasts so far."""
-        return _headline(self._evaluate(self.episode_predictions(), self._episode_gt))
+        return _headline(self._evaluate(self.episode_predictions(), self._episode_gt).summary)
 
     def episode_predictions(self) -> PredictionArrays:
         """The episode's forecasts so far, city frame, as the forecasting metric takes them."""
@@ -558,8 +558,8 @@ class V4CForecastEnv(gym.Env):
         return evaluate_arrays(predictions, gt, top_k=min(c.top_k, c.num_modes) if c.compat == "fixed" else c.top_k,
                                max_range_m=c.max_range_m, compat=c.compat)  # fmt: skip
 
-    def _reward(self, result) -> float:
-        value = result.summary["mean_mAP_F"]
+    def _reward(self, summary: dict) -> float:
+        value = summary["mean_mAP_F"]
         return 0.0 if not np.isfinite(value) else value
 
     # ------------------------------------------------------------------ rendering
@@ -572,8 +572,7 @@ class V4CForecastEnv(gym.Env):
         return render_frame(self)
 
 
-def _headline(result) -> dict:
-    summary = result.summary
+def _headline(summary: dict) -> dict:
     nonlinear = summary["per_profile"][PROFILES[2]]["mAP_F"]
     return {
         "mAP_F": summary["mean_mAP_F"],
