@@ -121,7 +121,7 @@ def _pair_intersection_kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     denom[parallel] = 1.0
     t = (qpx * sy - qpy * sx) / denom
     u = (qpx * ry - qpy * rx) / denom
-    crossing = ~parallel & (t >= 0.0) & (t <= 1.0) & (u >= 0.0) & (u <= 1.0)
+    crossing = ~parallel & (np.abs(t - 0.5) <= 0.5) & (np.abs(u - 0.5) <= 0.5)  # t, u in [0, 1]
     px = X[0][:, :, None] + t * rx
     py = Y[0][:, :, None] + t * ry
 
@@ -133,8 +133,7 @@ def _pair_intersection_kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     PX -= (np.where(mask, PX, 0.0).sum(axis=1) * inv)[:, None]
     PY -= (np.where(mask, PY, 0.0).sum(axis=1) * inv)[:, None]
     # The intersection is convex and contains the mean of its vertices: angle order is polygon order.
-    angle = np.arctan2(PY, PX)
-    angle[~mask] = np.inf
+    angle = np.where(mask, np.arctan2(PY, PX), np.inf)
     order = np.argsort(angle, axis=1)
     rows = np.arange(p)[:, None]
     PX = PX[rows, order]
@@ -177,9 +176,9 @@ def _ratio(inter: np.ndarray, area_a: np.ndarray, area_b: np.ndarray) -> np.ndar
 def _pair_iou_3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(P,) 3-D IoU of aligned pairs of checked (P, 7) boxes."""
     inter = _pair_intersection(a, b) * _height_overlap(a, b)
-    vol_a = a[:, 3] * a[:, 4] * a[:, 5]
-    vol_b = b[:, 3] * b[:, 4] * b[:, 5]
-    return _ratio(inter, vol_a, vol_b)
+    union = a[:, 3] * a[:, 4] * a[:, 5] + b[:, 3] * b[:, 4] * b[:, 5] - inter
+    # A zero union means two empty boxes: IoU 0, not NaN.
+    return inter / np.where(union > 0.0, union, np.inf)
 
 
 def _pair_iou_bev(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -192,8 +191,10 @@ def _overlapping_pairs(
     b: np.ndarray,
     groups_a: np.ndarray | None = None,
     groups_b: np.ndarray | None = None,
+    ordered: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Unchecked `overlapping_pairs`."""
+    """Unchecked `overlapping_pairs`; `ordered=False` skips the row-major sort (the tracker sorts
+    the pairs by IoU anyway)."""
     n, m = a.shape[0], b.shape[0]
     if n == 0 or m == 0:
         empty = np.zeros(0, dtype=np.int64)
@@ -204,7 +205,7 @@ def _overlapping_pairs(
     radius_b = 0.5 * np.hypot(b[:, 3], b[:, 4]) + _INSIDE_EPS
     if n * m <= _DENSE_PAIRS:
         return _dense_pairs(a, b, radius_a, radius_b, groups_a, groups_b)
-    return _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b)
+    return _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b, ordered)
 
 
 def _dense_pairs(a, b, radius_a, radius_b, groups_a, groups_b):
@@ -218,7 +219,7 @@ def _dense_pairs(a, b, radius_a, radius_b, groups_a, groups_b):
     return ia.astype(np.int64), ib.astype(np.int64)
 
 
-def _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b):
+def _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b, ordered=True):
     """Sweep along x: candidates of a box of `a` are the boxes of `b` (of its group) within its reach in x.
 
     Groups are laid side by side on the x axis (group g shifted by g spans), so one sort and two
@@ -248,10 +249,11 @@ def _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b):
     dx = xa[ia] - xb[ib]
     dy = a[ia, 1] - b[ib, 1]
     rr = radius_a[ia] + radius_b[ib]
+    # Groups need no check here: their key ranges lie more than any reach apart.
     keep = dx * dx + dy * dy <= rr * rr
-    if groups_a is not None:
-        keep &= groups_a[ia] == groups_b[ib]
     ia, ib = ia[keep], ib[keep]
+    if not ordered:
+        return ia, ib
     order = np.argsort(ia * m + ib, kind="stable")
     return ia[order], ib[order]
 

@@ -211,6 +211,31 @@ class TrackerState:
     score_sum: np.ndarray
 
 
+@dataclass(frozen=True)
+class _GapFills:
+    """The gap fills of one step as flat rows sorted by (sweep, track id); split into SweepTracks only
+    when asked for (the environment reads histories, not fills)."""
+
+    sweep_index: np.ndarray  # (E,) int64
+    track_ids: np.ndarray
+    boxes: np.ndarray
+    class_ids: np.ndarray
+    scores: np.ndarray
+    velocities: np.ndarray
+    hits: np.ndarray
+
+    def split(self, timestamp_of) -> tuple[SweepTracks, ...]:
+        out = []
+        sweeps, starts = np.unique(self.sweep_index, return_index=True)
+        ends = np.append(starts[1:], self.sweep_index.size)
+        for sweep, a, b in zip(sweeps.tolist(), starts.tolist(), ends.tolist()):
+            out.append(SweepTracks(
+                sweep, timestamp_of(sweep), self.track_ids[a:b], self.boxes[a:b], self.class_ids[a:b],
+                self.scores[a:b], self.velocities[a:b], self.hits[a:b], np.ones(b - a, dtype=bool),
+            ))
+        return tuple(out)
+
+
 def wrap_angle(angle):
     """Angles in [-pi, pi), left bit-identical when already there (so repeated wrapping does not drift)."""
     angle = np.asarray(angle, dtype=np.float64)
@@ -258,8 +283,8 @@ def greedy_match(
 
     Args:
         iou: (P,) float64 IoU of each candidate pair.
-        det_index, trk_index: (P,) int64, in row-major (detection, then track) order, which breaks
-            ties in IoU.
+        det_index, trk_index: (P,) int64; ties in IoU go to the lower detection index, then the
+            lower track index (AB3DMOT's stable order over its (detections, tracks) matrix).
         threshold: the minimum IoU of a match.
 
     Returns:
@@ -268,7 +293,7 @@ def greedy_match(
     keep = iou >= threshold
     if not keep.all():
         iou, det_index, trk_index = iou[keep], det_index[keep], trk_index[keep]
-    order = np.argsort(-iou, kind="stable")
+    order = np.lexsort((trk_index, det_index, -iou))
     det_index, trk_index = det_index[order], trk_index[order]
     if det_index.size == 0:
         return det_index, trk_index
@@ -385,7 +410,7 @@ def _validate(detections: Detections, sweep: int, last_timestamp: int | None) ->
 
 
 class _Backend(Protocol):
-    def step(self, boxes, class_ids, scores, sweep, timestamp) -> tuple[SweepTracks, tuple[SweepTracks, ...]]: ...
+    def step(self, boxes, class_ids, scores, sweep, timestamp) -> tuple[SweepTracks, _GapFills | None]: ...
 
     def history(self, track_ids: np.ndarray, horizon: int, sweep: int, timestamps: np.ndarray) -> TrackHistory: ...
 
@@ -507,12 +532,20 @@ class _FilterpyBackend:
         updated = [t for t in self._all() if t.time_since_update == 0]
         output = self._sweep_tracks(
             sweep, timestamp, updated, [t.box() for t in updated],
-            [t.kf.x[7:, 0] * cfg.sweep_hz for t in updated], interpolated=False,
+            [t.kf.x[7:, 0] * cfg.sweep_hz for t in updated],
         )
-        fill_out = tuple(
-            self._sweep_tracks(s, None, [f[0] for f in fs], [f[1] for f in fs], [f[2] for f in fs], True)
-            for s, fs in sorted(fills.items())
-        )
+        fill_out = None
+        if fills:
+            rows = sorted((s, trk.track_id, trk, box, vel) for s, fs in fills.items() for trk, box, vel in fs)
+            fill_out = _GapFills(
+                np.array([r[0] for r in rows], dtype=np.int64),
+                np.array([r[1] for r in rows], dtype=np.int64),
+                np.stack([r[3] for r in rows]),
+                np.array([r[2].class_id for r in rows], dtype=np.int16),
+                np.array([r[2].score_sum / r[2].hits for r in rows]),
+                np.stack([r[4] for r in rows]),
+                np.array([r[2].hits for r in rows], dtype=np.int64),
+            )
 
         oldest = sweep - cfg.history + 1
         for c in list(self.tracks):
@@ -527,7 +560,7 @@ class _FilterpyBackend:
         return output, fill_out
 
     @staticmethod
-    def _sweep_tracks(sweep, timestamp, tracks, boxes, velocities, interpolated) -> SweepTracks:
+    def _sweep_tracks(sweep, timestamp, tracks, boxes, velocities) -> SweepTracks:
         if not tracks:
             return SweepTracks.empty(sweep, timestamp)
         order = np.argsort([t.track_id for t in tracks], kind="stable")
@@ -542,7 +575,7 @@ class _FilterpyBackend:
             np.array([t.score_sum / t.hits for t in tracks]),
             np.stack([velocities[i] for i in order]).astype(np.float64),
             np.array([t.hits for t in tracks], dtype=np.int64),
-            np.full(n, interpolated),
+            np.zeros(n, dtype=bool),
         )
 
     def history(self, track_ids, horizon, sweep, timestamps):
@@ -685,12 +718,12 @@ class _BatchedBackend:
         matched_det = matched_trk = np.zeros(0, dtype=np.int64)
         if self.ids.size and m:
             predicted = self.x[:, STATE_TO_BOX]
-            di, ti = _overlapping_pairs(boxes, predicted, class_ids, self.cls)
+            di, ti = _overlapping_pairs(boxes, predicted, class_ids, self.cls, ordered=False)
             if di.size:
                 iou = _pair_iou_3d(boxes[di], predicted[ti])
                 matched_det, matched_trk = greedy_match(iou, di, ti, cfg.iou_threshold)
 
-        fills: tuple[SweepTracks, ...] = ()
+        fills = None
         if matched_trk.size:
             # Rows in id order, so that the gap fills come out sorted.
             order = np.argsort(matched_trk)
@@ -727,44 +760,52 @@ class _BatchedBackend:
         )
         dead = self.tsu >= cfg.max_age
         if dead.any():
-            keep = ~dead
-            n = int(keep.sum())
+            # Rows before the first dead one stay put; short-lived tracks (false positives) are the
+            # newest rows, so the compaction usually moves only a few.
+            first = int(np.argmax(dead))
+            keep = ~dead[first:]
+            n = first + int(keep.sum())
             for buf in self._buffers:
-                buf[:n] = buf[: self.n][keep]
+                buf[first:n] = buf[first : self.n][keep]
             self.n = n
             self._bind()
         return output, fills
 
-    def _fill_gaps(self, rows: np.ndarray, new_box: np.ndarray, sweep: int) -> tuple[SweepTracks, ...]:
+    def _fill_gaps(self, rows: np.ndarray, new_box: np.ndarray, sweep: int) -> "_GapFills | None":
+        """Interpolate the missed sweeps of tracks `rows` (k,), just updated to `new_box` (k, 7), into
+        their history; returns the fills as flat rows."""
         cfg = self.config
         gap = sweep - self.last_sweep[rows] - 1
-        has_gap = (gap >= 1) & (gap <= cfg.max_gap)
-        if not has_gap.any():
-            return ()
-        by_sweep: dict[int, list[SweepTracks]] = {}
-        for g in range(1, cfg.max_gap + 1):
-            sel = np.nonzero(gap == g)[0]
-            if not sel.size:
-                continue
-            r = rows[sel]
-            start = self.last_box[r]
-            end = new_box[sel]
-            velocity = _fill_velocity(start, end, np.full(sel.size, g + 1), cfg.sweep_hz)
-            for k in range(1, g + 1):
-                filled = interpolate_boxes(start, end, np.full(sel.size, k / (g + 1)))
-                s = sweep - g - 1 + k
-                if sweep - s < cfg.history:
-                    c = s % cfg.history
-                    self.past[r, c] = filled
-                    self.flags[r, c] = _VALID | _INTERP
-                by_sweep.setdefault(s, []).append(
-                    SweepTracks(
-                        s, None, self.ids[r], filled, self.cls[r].astype(np.int16),
-                        self.score_sum[r] / self.hits[r], velocity, self.hits[r],
-                        np.ones(sel.size, dtype=bool),
-                    )
-                )
-        return tuple(SweepTracks.concatenate(parts) for _, parts in sorted(by_sweep.items()))
+        sel = np.nonzero((gap >= 1) & (gap <= cfg.max_gap))[0]
+        if not sel.size:
+            return None
+        # One row per (track, missed sweep): track sel[i] repeated gap times, k = 1..gap.
+        g = gap[sel]
+        entry = np.repeat(sel, g)
+        k = np.arange(entry.size) - np.repeat(np.cumsum(g) - g, g) + 1
+        steps = gap[entry] + 1
+        r = rows[entry]
+        start = self.last_box[r]
+        end = new_box[entry]
+        filled = interpolate_boxes(start, end, k / steps)
+        fill_sweep = sweep - steps + k
+        in_window = sweep - fill_sweep < cfg.history
+        col = fill_sweep[in_window] % cfg.history
+        self.past[r[in_window], col] = filled[in_window]
+        self.flags[r[in_window], col] = _VALID | _INTERP
+        ids = self.ids[r]
+        order = np.lexsort((ids, fill_sweep))
+        r = r[order]
+        hits = self.hits[r]
+        return _GapFills(
+            fill_sweep[order],
+            ids[order],
+            filled[order],
+            self.cls[r].astype(np.int16),
+            self.score_sum[r] / hits,
+            _fill_velocity(start[order], end[order], steps[order], cfg.sweep_hz),
+            hits,
+        )
 
     def _birth(self, dets, boxes, class_ids, scores, sweep, col) -> None:
         b = dets.size
@@ -848,7 +889,8 @@ class Tracker:
         # Long enough for the history window and for every sweep a gap fill can reach back to.
         self._timestamps = np.zeros(max(self.config.history, self.config.max_gap + 1), dtype=np.int64)
         self._last_output = SweepTracks.empty(-1, 0)
-        self._fills: tuple[SweepTracks, ...] = ()
+        self._raw_fills: _GapFills | None = None
+        self._fills: tuple[SweepTracks, ...] | None = ()
 
     @property
     def num_sweeps(self) -> int:
@@ -861,6 +903,9 @@ class Tracker:
 
         Their `timestamp_ns` is that sweep's timestamp and `interpolated` is all True.
         """
+        if self._fills is None:
+            ring = self._timestamps.shape[0]
+            self._fills = self._raw_fills.split(lambda s: int(self._timestamps[s % ring]))
         return self._fills
 
     def step(self, detections: Detections) -> SweepTracks:
@@ -885,9 +930,8 @@ class Tracker:
         self._last_timestamp = timestamp
         ring = self._timestamps.shape[0]
         self._timestamps[sweep % ring] = timestamp
-        self._fills = tuple(
-            SweepTracks(f.sweep_index, int(self._timestamps[f.sweep_index % ring]), *_fields(f)) for f in fills
-        )
+        self._raw_fills = fills
+        self._fills = () if fills is None else None  # built on first access
         self._last_output = output
         return output
 
@@ -919,11 +963,6 @@ class Tracker:
     def state(self) -> TrackerState:
         """The filters of every live track (coasting ones included), sorted by id."""
         return self._impl.state()
-
-
-def _fields(tracks: SweepTracks) -> tuple:
-    return (tracks.track_ids, tracks.boxes, tracks.class_ids, tracks.scores, tracks.velocities,
-            tracks.hits, tracks.interpolated)
 
 
 @dataclass(frozen=True)
