@@ -86,6 +86,9 @@ class TrackerConfig:
     sweep_hz: float = 10.0
 
     def __post_init__(self) -> None:
+        for name in ("iou_threshold", "sweep_hz"):
+            if not isinstance(getattr(self, name), (int, float, np.number)) or isinstance(getattr(self, name), bool):
+                raise ValueError(f"TrackerConfig.{name} must be a number, got {getattr(self, name)!r}")
         if not (np.isfinite(self.iou_threshold) and 0.0 <= self.iou_threshold <= 1.0):
             raise ValueError(f"TrackerConfig.iou_threshold must be in [0, 1], got {self.iou_threshold}")
         for name, low in (("max_age", 1), ("max_gap", 0), ("history", 1)):
