@@ -502,6 +502,14 @@ def test_interpolation_takes_the_short_arc():
     b = np.array([3, 0, 0, 4, 2, 1.5, -math.pi + 0.1])
     mid = interpolate_boxes(a, b, 0.5)
     assert abs(abs(mid[6]) - math.pi) < 1e-12 and mid[0] == 1.5
+    # a reversed heading across the gap is a detector flip, not a U-turn in 0.3 s
+    flipped = b.copy()
+    flipped[6] = 0.2
+    quarter = interpolate_boxes(a, flipped, 0.25)
+    turn = wrap_angle(0.2 + math.pi - a[6])  # the axis rotates by 0.3 rad
+    assert quarter[6] == pytest.approx(wrap_angle(a[6] + 0.25 * turn))
+    assert interpolate_boxes(a, flipped, 0.25, reversible=False)[6] == pytest.approx(
+        wrap_angle(a[6] + 0.25 * wrap_angle(0.2 - a[6])))
     filled = fill_gap(a, b, 2)
     assert filled.shape == (2, 7)
     np.testing.assert_allclose(filled[:, 0], [1, 2])
@@ -594,3 +602,13 @@ def test_greedy_match_long_chain_uses_sequential_finish():
     d, t = greedy_match(iou, det, trk, 0.1)
     assert sorted(zip(d.tolist(), t.tolist())) == _sequential_greedy(iou, det, trk, 0.1)
     assert sorted(zip(d.tolist(), t.tolist())) == [(k, k) for k in range(n)]
+
+
+def test_gap_fill_across_a_heading_flip_keeps_the_box_axis():
+    tracker = Tracker()
+    for t in range(6):
+        yaw = 0.3 if t < 5 else 0.3 + math.pi  # re-detected after the gap with a reversed heading
+        tracker.step(dets(t, [] if t == 4 else [car(1.0 * t, 0.0, yaw)], CAR))
+    (fill,) = tracker.fills
+    assert fill.sweep_index == 4
+    assert abs(wrap_angle(fill.boxes[0, 6] - 0.3)) < 0.05  # not a 90-degree sideways box

@@ -13,15 +13,24 @@ import numpy as np
 from v4c_env.scene import wrap_angle
 
 
-def interpolate_boxes(start: np.ndarray, end: np.ndarray, fraction: np.ndarray | float) -> np.ndarray:
+def interpolate_boxes(
+    start: np.ndarray, end: np.ndarray, fraction: np.ndarray | float, reversible: bool = True
+) -> np.ndarray:
     """Boxes a `fraction` of the way from `start` to `end`.
 
     Centre and size are interpolated linearly; yaw along the shorter arc (a track crossing the
     +-pi seam must not spin the other way round), and the result is wrapped to [-pi, pi).
 
+    With `reversible` (the default), a turn of more than 90 degrees is taken as a reversed heading,
+    not a turn: detectors often report a box's heading backwards, AB3DMOT's orientation correction
+    then flips the track, and no road user turns round within a few sweeps. The interpolated boxes
+    keep `start`'s heading and follow the small rotation of the box's axis.
+
     Args:
         start, end: (..., 7) x, y, z, length, width, height, yaw.
-        fraction: scalar or an array broadcasting against (...,), 0 gives `start`, 1 gives `end`.
+        fraction: scalar or an array broadcasting against (...,), 0 gives `start`, 1 gives `end`
+            (up to the reversed heading).
+        reversible: interpolate the box axis rather than the heading when they differ by > 90 deg.
 
     Returns:
         (..., 7) float64.
@@ -31,6 +40,8 @@ def interpolate_boxes(start: np.ndarray, end: np.ndarray, fraction: np.ndarray |
     fraction = np.asarray(fraction, dtype=np.float64)[..., None]
     out = start + fraction * (end - start)
     turn = wrap_angle(end[..., 6] - start[..., 6])
+    if reversible:
+        turn = np.where(np.abs(turn) > np.pi / 2, wrap_angle(turn + np.pi), turn)
     out[..., 6] = wrap_angle(start[..., 6] + fraction[..., 0] * turn)
     return out
 
