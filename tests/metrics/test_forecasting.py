@@ -627,6 +627,10 @@ BAD_GROUND_TRUTH = {
     "repeated timestamp": (lambda g: g["log"][1].update(timestamp_ns=ts(0)), "repeated timestamp"),
     "not a list": (lambda g: g.update(log="frames"), "expected a list of frames"),
     "frame not a dict": (lambda g: g["log"].__setitem__(1, None), "frame 1: expected a dict"),
+    "float32 translation": (
+        lambda g: g["log"][1].update(translation_m=g["log"][1]["translation_m"].astype(np.float32)),
+        "expected float64",
+    ),
 }
 
 
@@ -637,6 +641,22 @@ def test_bad_ground_truth(case):
     fn(gt)
     with pytest.raises(ValueError, match=message):
         evaluate({}, gt)
+
+
+def test_lenient_containers():
+    """Object arrays of agents (as the official filters leave them), numpy timestamps, np.str_ names,
+    a log without frames, and a missing frame (no forecast there) all read as the obvious thing."""
+    preds, gt = _good()
+    ref = evaluate(preds, gt)
+    agents = preds["log"][ts(0)]
+    for a in agents:
+        a["name"] = np.str_(a["name"])
+    arr = np.empty(len(agents), dtype=object)
+    arr[:] = agents
+    alt = {"log": {np.int64(ts(0)): arr}, "empty": {}}
+    gt["empty"] = []
+    assert max_cell_difference(evaluate(alt, gt).cells, ref.cells) == 0.0
+    assert evaluate({}, gt).map_f[0, CATEGORIES.index("REGULAR_VEHICLE")] == 0.0
 
 
 def test_unscored_av2_categories_are_ignored_like_the_official():

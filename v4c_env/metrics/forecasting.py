@@ -469,7 +469,9 @@ def _candidate_pairs(p_key, p_xy, g_key, g_xy, ref_xy_p, ref_xy_g, max_dist):
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
     if len(p_key) == 0 or len(g_key) == 0:
         return empty
-    lim = 1 << 20
+    # Cells beyond +-lim (147 km at 4.5 m) merge, which only adds candidates; a small lim keeps the
+    # hash (key * span + cx) * span + cy within int64 for up to 10^8 frames.
+    lim = 1 << 15
 
     def cells(xy, ref):
         c = np.floor((xy - ref) / _CELL)
@@ -946,13 +948,15 @@ def predictions_from_official(predictions, ground_truth: GroundTruthAgents, comp
     for f, (log_id, ts) in enumerate(names):
         index.setdefault(log_id, {})[ts] = f
     for log_id, frames in predictions.items():
-        if log_id not in index:
-            raise ValueError(f"predictions log {log_id}: not in the ground truth")
         if not isinstance(frames, Mapping):
             raise ValueError(f"predictions log {log_id}: expected a dict {{timestamp_ns: [agent, ...]}}")
+        if log_id not in index and frames:
+            raise ValueError(f"predictions log {log_id}: not in the ground truth (or it has no frames)")
         for ts, agents in frames.items():
             if not _is_int_scalar(ts) or int(ts) not in index[log_id]:
                 raise ValueError(f"predictions log {log_id} timestamp {ts}: not a ground-truth frame of the log")
+            if isinstance(agents, np.ndarray) and agents.ndim == 1 and agents.dtype == object:
+                continue  # an object array of dicts, as the official filters leave them
             if not isinstance(agents, Sequence) or isinstance(agents, (str, bytes)):
                 raise ValueError(f"predictions log {log_id} timestamp {ts}: expected a list of agents")
 
@@ -960,7 +964,7 @@ def predictions_from_official(predictions, ground_truth: GroundTruthAgents, comp
     spans: list[tuple[int, int, object, object]] = []  # (start, frame, log, ts)
     for f, (log_id, ts) in enumerate(names):
         lst = predictions.get(log_id, {}).get(ts)
-        if lst:
+        if lst is not None and len(lst):
             spans.append((len(agents), f, log_id, ts))
             agents.extend(lst)
     starts = np.array([s[0] for s in spans], dtype=np.int64)
@@ -1027,7 +1031,7 @@ def _fast_agents(agents):
     score_list = [a["score"] for a in agents]
     det_list = [a["detection_score"] for a in agents]
     xy_list = [a["current_translation_m"] for a in agents]
-    cls = np.array([CATEGORY_TO_ID[a["name"]] if type(a["name"]) is str else -1 for a in agents], dtype=np.int64)
+    cls = np.array([CATEGORY_TO_ID.get(n, -1) if isinstance(n := a["name"], str) else -1 for a in agents], dtype=np.int64)
     if (cls < 0).any():
         return None
     types = {type(t) for t in traj_list} | {type(x) for x in xy_list} | {type(s) for s in score_list}

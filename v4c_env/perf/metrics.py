@@ -7,7 +7,8 @@ boxes, plus false positives, with distinct detection scores. Sizes are counted i
 (boxes with a future within 50 m): about 2k, 8k and 32k.
 
 Times are in-process wall-clock seconds, the best of 5 runs for V4C and of 2 for the official
-evaluator (1 at the largest size): `official` is `av2.evaluation.forecasting.eval.evaluate` on
+evaluator (1 at the largest size), with the garbage collector off while timing (as timeit does):
+`official` is `av2.evaluation.forecasting.eval.evaluate` on
 deep copies (it mutates its inputs; the copy is not timed), `v4c` is `v4c_env.metrics.forecasting.
 evaluate` on the same dicts (conversion included), `v4c_arrays` is `evaluate_arrays` on arrays built
 beforehand (what the environment calls). Each run also checks that every cell agrees.
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import gc
 import io
 import time
 
@@ -114,11 +116,17 @@ def _count_agents(frames) -> int:
 
 
 def _time(fn, repeat: int) -> float:
+    """Best wall-clock time of `repeat` calls, the garbage collector off during each (as timeit)."""
     best = np.inf
     for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
+        gc.collect()
+        gc.disable()
+        try:
+            start = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - start)
+        finally:
+            gc.enable()
     return best
 
 
@@ -133,10 +141,14 @@ def run(sizes=SIZES) -> dict:
         t_official = np.inf
         for _ in range(2 if size <= 8192 else 1):  # best of two where it is affordable
             p_copy, g_copy = copy.deepcopy(preds), copy.deepcopy(gt)
-            start = time.perf_counter()
-            with contextlib.redirect_stderr(io.StringIO()):  # tqdm
-                official = av2_eval.evaluate(p_copy, g_copy, 5, 50, None)
-            t_official = min(t_official, time.perf_counter() - start)
+            holder = {}
+
+            def official_run():
+                with contextlib.redirect_stderr(io.StringIO()):  # tqdm
+                    holder["result"] = av2_eval.evaluate(p_copy, g_copy, 5, 50, None)
+
+            t_official = min(t_official, _time(official_run, 1))
+            official = holder["result"]
 
         ours = forecasting.evaluate(preds, gt, top_k=5, max_range_m=50)
         t_ours = _time(lambda: forecasting.evaluate(preds, gt, top_k=5, max_range_m=50), 5)
