@@ -694,6 +694,7 @@ def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m,
     cls_o = p_cls[order]
     bounds = np.searchsorted(cls_o, np.arange(NUM_CLASSES + 1))
     recall_points = np.linspace(0, 1, NUM_RECALL_SAMPLES)
+    counts = np.arange(1, num_p + 1, dtype=float)
 
     ap = np.full((NUM_PROFILES, NUM_CLASSES, NUM_THRESHOLDS), np.nan)
     ade = np.full((NUM_PROFILES, NUM_CLASSES), np.nan)
@@ -706,17 +707,17 @@ def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m,
             mt = matched_o[t, s, a:b]
             incl = mt | cohort
             tp = hit_o[t, s, a:b][incl]
-            ntp = int(tp.sum())
-            if ntp == 0:
+            if not tp.any():
                 ap[s, c, t] = 0
                 if t == TP_THRESHOLD_INDEX:
                     ade[s, c] = fde[s, c] = MAX_DISPLACEMENT_M
                 continue
             tp_cum = np.cumsum(tp).astype(float)
-            fp_cum = np.cumsum(~tp).astype(float)
-            precision = tp_cum / (fp_cum + tp_cum)
+            # fp_cum + tp_cum is exactly 1, 2, 3, ... (integer counts), the official denominator.
+            precision = tp_cum / counts[: len(tp)]
             recall = tp_cum / float(npos)
-            ap[s, c, t] = np.mean(np.interp(recall_points, recall, precision, right=0))
+            # np.mean of 101 values is add.reduce / 101, bit for bit; calling it directly saves time.
+            ap[s, c, t] = np.add.reduce(np.interp(recall_points, recall, precision, right=0)) / NUM_RECALL_SAMPLES
             if t == TP_THRESHOLD_INDEX:
                 be = base_o[t, s, a:b][mt]
                 ade[s, c] = min(float(np.mean(e_ade[be])), MAX_DISPLACEMENT_M)
