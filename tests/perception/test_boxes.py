@@ -87,21 +87,27 @@ def test_near_pairs_match_shapely(a, fx, fy, dyaw, off):
 
 
 @SETTINGS
-@given(boxes(), st.sampled_from([0, 1, 2, 3]), st.floats(0.0, 1.0), offset)
-def test_touching_boxes(a, side, slide, off):
-    # b is a copy of a moved by exactly one length or width along a's axes (edge to edge), and
-    # slid along the shared edge: the footprints touch, the intersection area is 0.
+@given(boxes(), st.sampled_from([0, 1, 2, 3]), st.floats(0.0, 1.0), st.sampled_from([0.0, 1e-3, 0.05]), offset)
+def test_touching_boxes(a, side, slide, overlap, off):
+    # b is a copy of a moved by one length or width along a's axes, less `overlap`, and slid along
+    # the shared edge: with overlap 0 the footprints touch (area 0), otherwise they share a strip of
+    # overlap x (1 - slide) x edge length.
+    # Exactly shared edges are checked against that formula, not shapely: GEOS returns the whole
+    # polygon for some of them (e.g. a = [0, 0, 0, 1.375, 0.5, 1, 1.25], b moved by -0.5 across).
     c, s = math.cos(a[6]), math.sin(a[6])
     axis = np.array([c, s]) if side < 2 else np.array([-s, c])
     along = np.array([-s, c]) if side < 2 else np.array([c, s])
     step = a[3] if side < 2 else a[4]
+    edge = a[4] if side < 2 else a[3]
+    overlap = min(overlap, 0.5 * step)
     sign = 1 if side % 2 == 0 else -1
     b = a.copy()
-    b[:2] += sign * step * axis + slide * (a[4] if side < 2 else a[3]) * along
+    b[:2] += sign * (step - overlap) * axis + slide * edge * along
     a, b = shifted(a, off), shifted(b, off)
     area = bev_intersection_area(a[None], b[None])[0, 0]
-    assert area == pytest.approx(shapely_area(a, b), abs=TOL)
-    assert area == pytest.approx(0.0, abs=TOL)
+    assert area == pytest.approx(overlap * (1 - slide) * edge, abs=TOL)
+    if overlap > 0:
+        assert area == pytest.approx(shapely_area(a, b), abs=TOL)
 
 
 @SETTINGS
