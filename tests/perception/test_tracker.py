@@ -612,3 +612,24 @@ def test_gap_fill_across_a_heading_flip_keeps_the_box_axis():
     (fill,) = tracker.fills
     assert fill.sweep_index == 4
     assert abs(wrap_angle(fill.boxes[0, 6] - 0.3)) < 0.05  # not a 90-degree sideways box
+
+
+@pytest.mark.parametrize("backend", ["batched", "filterpy"])
+def test_copied_and_pickled_trackers_continue_identically(backend):
+    import copy
+    import pickle
+
+    stream = random_stream(seed=11, num_sweeps=60)
+    tracker = Tracker(backend=backend)
+    for d in stream[:30]:
+        tracker.step(d)
+    clones = [copy.deepcopy(tracker), pickle.loads(pickle.dumps(tracker))]
+    for d in stream[30:]:
+        out = tracker.step(d)
+        for clone in clones:
+            other = clone.step(d)
+            np.testing.assert_array_equal(out.track_ids, other.track_ids)
+            np.testing.assert_array_equal(out.boxes, other.boxes)
+    for clone in clones:
+        np.testing.assert_array_equal(clone.history().boxes, tracker.history().boxes)
+        np.testing.assert_array_equal(clone.state().P, tracker.state().P)

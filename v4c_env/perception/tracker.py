@@ -660,6 +660,17 @@ class _BatchedBackend:
                 new[: self.n] = buf[: self.n]
         self._bind()
 
+    _VIEWS = ("meta", "table", "past", "flags", "ids", "cls", "tsu", "hits", "last_sweep", "x", "P",
+              "score_sum", "last_box")
+
+    def __getstate__(self) -> dict:
+        # Views would be pickled (and deep-copied) as independent arrays; rebuild them instead.
+        return {k: v for k, v in self.__dict__.items() if k not in self._VIEWS}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind()
+
     def _bind(self) -> None:
         n = self.n
         self.meta, self.table, self.past, self.flags = (buf[:n] for buf in self._buffers)
