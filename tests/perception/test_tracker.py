@@ -370,6 +370,8 @@ def _corrupt(field: str, value, row: int = 0, col: int = 0) -> Detections:
         (lambda: _corrupt("class_ids", NUM_CLASSES), "class_ids"),
         (lambda: _corrupt("class_ids", -1), "class_ids"),
         (lambda: _corrupt("scores", np.nan), "scores"),
+        (lambda: _corrupt("scores", np.inf, 1), "scores"),
+        (lambda: _corrupt("scores", -0.5), "scores"),
         (lambda: Detections(T0 - 5, np.zeros((0, 7)), np.zeros(0, np.int16), np.zeros(0), np.zeros(0, np.int32)),
          "timestamp_ns"),
         (lambda: dets(0, [car(0, 0)], CAR), "timestamp_ns"),  # same timestamp as sweep 0

@@ -402,12 +402,12 @@ def _validate(detections: Detections, sweep: int, last_timestamp: int | None) ->
     if not np.isfinite(boxes).all():
         rows = np.nonzero(~np.isfinite(boxes).all(axis=1))[0]
         raise ValueError(f"{where}: boxes contains NaN or infinity (rows {rows[:5].tolist()})")
-    if (boxes[:, 3:6] <= 0).any():
+    if boxes[:, 3:6].min() <= 0:
         rows = np.nonzero((boxes[:, 3:6] <= 0).any(axis=1))[0]
         raise ValueError(f"{where}: boxes has a non-positive length, width or height (rows {rows[:5].tolist()})")
     if class_ids.min() < 0 or class_ids.max() >= NUM_CLASSES:
         raise ValueError(f"{where}: class_ids has an unknown class id (valid: 0..{NUM_CLASSES - 1})")
-    if not np.isfinite(scores).all() or (scores < 0).any() or (scores > 1).any():
+    if not (scores.min() >= 0.0 and scores.max() <= 1.0):  # NaN fails both comparisons
         raise ValueError(f"{where}: scores must be finite and in [0, 1]")
     return boxes, class_ids.astype(np.int16), scores, timestamp
 
