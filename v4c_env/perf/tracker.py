@@ -13,6 +13,7 @@ for the slow filterpy reference. Both backends' outputs are checked to be the sa
 
 from __future__ import annotations
 
+import gc
 import platform
 import time
 
@@ -118,9 +119,15 @@ def _time(stream: list[Detections], backend: str, passes: int) -> tuple[float, f
     outputs = []
     for _ in range(passes):
         tracker = Tracker(backend=backend)
-        start, start_cpu = time.perf_counter(), time.process_time()
-        outputs = [tracker.step(d) for d in stream]
-        wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
+        # The collector would stop a pass at arbitrary sweeps; the stream's objects are long-lived.
+        gc.collect()
+        gc.disable()
+        try:
+            start, start_cpu = time.perf_counter(), time.process_time()
+            outputs = [tracker.step(d) for d in stream]
+            wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
+        finally:
+            gc.enable()
         if wall < best:
             best, best_cpu = wall, cpu
     return best, best_cpu, outputs
