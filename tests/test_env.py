@@ -210,6 +210,10 @@ def test_bad_configuration_lists_valid_keys():
         gym.make("V4CForecast-v0", perception="perfect")
     with pytest.raises(ValueError, match="num_modes"):
         EnvConfig(num_modes=7)
+    with pytest.raises(ValueError, match="top_k=1 or compat='fixed'"):
+        EnvConfig(num_modes=3)
+    assert EnvConfig(num_modes=3, top_k=1).num_modes == 3
+    assert EnvConfig(num_modes=8, compat="fixed").num_modes == 8
     with pytest.raises(ValueError, match="scenes"):
         EnvConfig(scenes="kitti:train")
     with pytest.raises(ValueError, match="unknown reset options"):

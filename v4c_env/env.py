@@ -82,8 +82,18 @@ class EnvConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-        if self.num_modes > 6 and self.compat == "av2":
-            raise ValueError(f"num_modes must be 1..6 with compat='av2', got {self.num_modes}")
+        if self.compat not in ("av2", "fixed"):
+            raise ValueError(f"compat must be 'av2' or 'fixed', got {self.compat!r}")
+        if self.compat == "av2":
+            # The official evaluator reads five modes for top_k=5 and fails beyond six.
+            if self.num_modes > 6:
+                raise ValueError(f"num_modes must be 1..6 with compat='av2', got {self.num_modes}")
+            if self.top_k not in (1, 5):
+                raise ValueError(f"top_k must be 1 or 5 with compat='av2', got {self.top_k}")
+            if self.top_k == 5 and self.num_modes < 5:
+                raise ValueError(
+                    f"num_modes={self.num_modes} needs top_k=1 or compat='fixed' (the official top_k=5 reads 5 modes)"
+                )
         if self.history_steps > TrackerConfig().history:
             raise ValueError(f"history_steps must be <= {TrackerConfig().history}, got {self.history_steps}")
         if self.reward not in REWARDS:
@@ -555,8 +565,7 @@ class V4CForecastEnv(gym.Env):
 
     def _evaluate(self, predictions: PredictionArrays, gt: GroundTruthAgents):
         c = self.config
-        return evaluate_arrays(predictions, gt, top_k=min(c.top_k, c.num_modes) if c.compat == "fixed" else c.top_k,
-                               max_range_m=c.max_range_m, compat=c.compat)  # fmt: skip
+        return evaluate_arrays(predictions, gt, top_k=c.top_k, max_range_m=c.max_range_m, compat=c.compat)
 
     def _reward(self, summary: dict) -> float:
         value = summary["mean_mAP_F"]

@@ -266,7 +266,7 @@ class ForecastFrames:
 
     def agents(self, max_range_m: float = 50.0) -> np.ndarray:
         """(num_frames, num_tracks) bool: agents of the protocol (a future, strictly within range)."""
-        dist = np.linalg.norm(self.xy - self.ego_xy[:, None, :], axis=-1)
+        dist = norm2(self.xy - self.ego_xy[:, None, :])
         return (self.num_future > 0) & (dist < max_range_m)
 
 
@@ -338,9 +338,19 @@ def motion_profile(
     linear_target = current_xy + time[:, None] * velocity
     steps = num_future if tolerance_steps is None else tolerance_steps
     tolerance = 1 + _FORECAST_SCALAR[steps] * MEAN_SPEED_BY_ID[class_ids]
-    static = np.linalg.norm(final - current_xy, axis=-1) < tolerance
-    linear = np.linalg.norm(final - linear_target, axis=-1) < tolerance
+    static = norm2(final - current_xy) < tolerance
+    linear = norm2(final - linear_target) < tolerance
     return np.where(static, STATIC, np.where(linear, LINEAR, NON_LINEAR)).astype(np.int8)
+
+
+def norm2(v: np.ndarray) -> np.ndarray:
+    """Norms of (..., 2) vectors, bit-identical to the official `np.linalg.norm` of each 2-vector.
+
+    `np.linalg.norm` of one vector calls a BLAS dot (a fused multiply-add on most CPUs); `np.vecdot`
+    calls the same kernel, whereas `sqrt(x*x + y*y)` can differ in the last bit and flip a comparison
+    at a threshold.
+    """
+    return np.sqrt(np.vecdot(v, v))
 
 
 def rotation_z(yaw: np.ndarray) -> np.ndarray:

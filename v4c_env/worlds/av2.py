@@ -28,7 +28,10 @@ def _require_av2():
         import av2.geometry.geometry  # noqa: F401
         import av2.map.map_api  # noqa: F401
         import av2.utils.io  # noqa: F401
-    except ImportError as error:
+    except ModuleNotFoundError as error:
+        # Only a missing av2 package means the extra is absent; any other import error is real.
+        if error.name is None or error.name.split(".")[0] != "av2":
+            raise
         raise ImportError(_INSTALL_HINT) from error
 
 
