@@ -94,8 +94,6 @@ class EnvConfig:
                 raise ValueError(
                     f"num_modes={self.num_modes} needs top_k=1 or compat='fixed' (the official top_k=5 reads 5 modes)"
                 )
-        if self.history_steps > TrackerConfig().history:
-            raise ValueError(f"history_steps must be <= {TrackerConfig().history}, got {self.history_steps}")
         if self.reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
         for name in ("map_radius_m", "matching_threshold_m", "max_range_m", "trajectory_bound_m"):
@@ -206,7 +204,7 @@ class V4CForecastEnv(gym.Env):
         self.render_mode = render_mode
         self._source = SceneSource(self.config.scenes, self.config.num_scenes, self.config.scene_cache)
         self._perception = self.config.perception_config
-        self._tracker = Tracker(TrackerConfig())
+        self._tracker = Tracker(TrackerConfig(history=self.config.history_steps))
         self._scene: Scene | None = None
         self._map_cache: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.observation_space = self._observation_space()
