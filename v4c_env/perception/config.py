@@ -185,12 +185,13 @@ class PerceptionConfig:
             the class's ambiguity.
         localization_correlation: AR(1) coefficient per sweep of the error processes.
         yaw_flip_rate: per-sweep probability of entering a heading flipped by pi, times
-            (1 + 3 / sqrt(1 + points)).
+            4 / sqrt(1 + points) (well-seen objects show their front).
         yaw_flip_exit: per-sweep probability of leaving it.
 
     Classification:
         confusion_rate: per-sweep probability (times the class's weight) of switching to a similar class.
         confusion_exit: per-sweep probability of switching back.
+        confusion_share: fraction of the confusion rate in a chain shared by all models.
 
     False positives:
         clutter_per_sweep: expected new clutter objects per sweep per model (54 m grid; scaled by
@@ -219,14 +220,14 @@ class PerceptionConfig:
     localization_noise: float = 1.0
     false_positive_rate: float = 1.0
     models: tuple[DetectorModel, ...] = SEED_MODELS
-    detection_logit_base: float = 1.3
-    visibility_gain: float = 0.45
+    detection_logit_base: float = -0.5
+    visibility_gain: float = 1.2
     range_gain: float = 2.0
     crowding_gain: float = 0.5
     range_power: float = 3.0
     hidden_detection_prob: float = 0.15
     miss_correlation: float = 0.85
-    model_miss_share: float = 0.6
+    model_miss_share: float = 0.8
     centre_sigma_m: float = 0.08
     centre_sigma_per_50m: float = 0.2
     centre_sigma_sparse_m: float = 0.35
@@ -239,6 +240,7 @@ class PerceptionConfig:
     yaw_flip_exit: float = 0.25
     confusion_rate: float = 0.02
     confusion_exit: float = 0.3
+    confusion_share: float = 0.0
     clutter_per_sweep: float = 2.0
     clutter_lifetime_sweeps: float = 4.0
     clutter_range_power: float = 1.0
@@ -271,8 +273,8 @@ class PerceptionConfig:
             value = getattr(self, f.name)
             if f.name in ("miss_correlation", "model_miss_share", "localization_correlation"):
                 _unit(f.name, value, closed_top=f.name == "model_miss_share")
-            elif f.name in ("hidden_detection_prob", "yaw_flip_rate", "yaw_flip_exit",
-                            "confusion_rate", "confusion_exit", "ghost_rate"):  # fmt: skip
+            elif f.name in ("hidden_detection_prob", "yaw_flip_rate", "yaw_flip_exit", "confusion_rate",
+                            "confusion_exit", "confusion_share", "ghost_rate"):  # fmt: skip
                 _unit(f.name, value, closed_top=True)
             elif f.name in ("detection_logit_base", "score_logit_base", "clutter_score_logit"):
                 _finite(f.name, value)

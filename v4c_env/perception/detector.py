@@ -17,7 +17,9 @@ Error mechanisms of one simulated detector, per ground-truth object and sweep:
   with standard deviations growing with range and with fewer points; headings of classes without a
   visible front (cones, bollards, pedestrians) are noisier.
 - Yaw flips by pi and class confusion (within groups of similar classes, rare ones more often) are
-  two-state Markov chains per object, so they last a few sweeps.
+  two-state Markov chains per object, so they last a few sweeps. Confusion can be shared by the
+  models (`confusion_share`: same training data, the same objects confused by all), which costs
+  tracking much more than detection; calibrated, it is per model.
 - False positives: clutter (static hallucinations that live a few sweeps, uniform over the grid's
   area, hence more at range) and ghosts (an extra box near a detected object, more at range), both
   scored below true positives.
@@ -28,6 +30,8 @@ same detections.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -152,7 +156,7 @@ def detect_scene(
         return oracle_detections(scene)
 
     geometry = _Geometry(scene)
-    shared = _ar1(rng, (scene.num_sweeps, scene.num_tracks), config.miss_correlation)
+    shared = shared_errors(scene, config, rng)
     per_model = [simulate_model(scene, config, model, rng, shared, geometry) for model in config.models]
 
     out = []
@@ -165,6 +169,45 @@ def detect_scene(
         merged = ensemble(boxes, classes, scores, config.ensemble_radius_m, gt)
         out.append(Detections(int(scene.timestamps_ns[t]), *merged))
     return out
+
+
+@dataclass(frozen=True)
+class SharedErrors:
+    """Error processes common to the simulated models (they see one point cloud, share training data).
+
+    Attributes:
+        miss_latent: (num_sweeps, num_tracks) unit AR(1) latent, the shared part of the miss decision.
+        confused: (num_sweeps, num_tracks) bool, the shared class-confusion chain.
+        alternative: (num_tracks,) int64, the class each object is confused with (itself if none).
+    """
+
+    miss_latent: np.ndarray
+    confused: np.ndarray
+    alternative: np.ndarray
+
+
+def _confusion_rate(config: PerceptionConfig, cls: np.ndarray) -> np.ndarray:
+    """(N,) per-sweep probability of starting a confusion, 0 for classes with no similar class."""
+    has_partner = np.array([len(CONFUSION_PARTNERS[k]) > 0 for k in cls], dtype=bool)
+    return config.confusion_rate * config.noise_level * CLASS_CONFUSION_WEIGHT_BY_ID[cls] * has_partner
+
+
+def shared_errors(scene: Scene, config: PerceptionConfig, rng: np.random.Generator) -> SharedErrors:
+    """Draw the error processes the models share for `scene`."""
+    shape = (scene.num_sweeps, scene.num_tracks)
+    cls = scene.class_ids.astype(np.int64)
+    latent = _ar1(rng, shape, config.miss_correlation)
+    rate = config.confusion_share * _confusion_rate(config, cls)
+    confused = _markov(rng, shape, rate[None, :], config.confusion_exit)
+    pick = rng.random(scene.num_tracks)
+    alternative = np.array(
+        [
+            CONFUSION_PARTNERS[k][int(u * len(CONFUSION_PARTNERS[k]))] if len(CONFUSION_PARTNERS[k]) else k
+            for k, u in zip(cls, pick)
+        ],
+        dtype=np.int64,
+    )
+    return SharedErrors(latent, confused, alternative)
 
 
 class _Geometry:
@@ -249,13 +292,13 @@ def simulate_model(
     config: PerceptionConfig,
     model: DetectorModel,
     rng: np.random.Generator,
-    shared_latent: np.ndarray,
+    shared: SharedErrors,
     geometry: _Geometry | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """One detector's raw output (before ensembling), per sweep.
 
     Args:
-        shared_latent: (num_sweeps, num_tracks) the AR(1) miss latent the models share.
+        shared: the error processes the models share (`shared_errors`).
 
     Returns:
         num_sweeps tuples (boxes (K, 7), class_ids (K,) int16, scores (K,), gt_index (K,) int32).
@@ -279,7 +322,7 @@ def simulate_model(
     p_detect = detection_probability(config, model, cls[None, :], points, r, geometry.neighbours)
     own = _ar1(rng, (T, N), config.miss_correlation)
     share = config.model_miss_share
-    latent = np.sqrt(share) * shared_latent + np.sqrt(1.0 - share) * own
+    latent = np.sqrt(share) * shared.miss_latent + np.sqrt(1.0 - share) * own
     detected = in_grid & (ndtr(latent) < p_detect)
 
     # --- localisation -----------------------------------------------------------------------
@@ -307,21 +350,14 @@ def simulate_model(
         * CLASS_YAW_AMBIGUITY_BY_ID[cls][None, :]
     )
     # Sparse objects show no clear front or back: flips start more often with fewer points.
-    flipped = _markov(rng, (T, N), config.yaw_flip_rate * nl * (1.0 + 3.0 * sparse), config.yaw_flip_exit)
+    flipped = _markov(rng, (T, N), config.yaw_flip_rate * nl * 4.0 * sparse, config.yaw_flip_exit)
     yaw = wrap_angle(yaw_true + sigma_yaw * e_yaw + np.pi * flipped)
 
     # --- classification ---------------------------------------------------------------------
-    has_partner = np.array([len(CONFUSION_PARTNERS[k]) > 0 for k in cls], dtype=bool)
-    p_confuse = config.confusion_rate * nl * CLASS_CONFUSION_WEIGHT_BY_ID[cls] * has_partner
-    confused = _markov(rng, (T, N), p_confuse[None, :], config.confusion_exit)
-    pick = rng.random(N)
-    alternative = np.array(
-        [
-            CONFUSION_PARTNERS[k][int(u * len(CONFUSION_PARTNERS[k]))] if len(CONFUSION_PARTNERS[k]) else k
-            for k, u in zip(cls, pick)
-        ],
-        dtype=np.int64,
-    )
+    # Models trained on the same data confuse the same objects: a shared chain plus their own.
+    own_rate = (1.0 - config.confusion_share) * _confusion_rate(config, cls)
+    confused = shared.confused | _markov(rng, (T, N), own_rate[None, :], config.confusion_exit)
+    alternative = shared.alternative
     label = np.where(confused, alternative[None, :], cls[None, :])
 
     # --- scores -----------------------------------------------------------------------------
