@@ -16,17 +16,19 @@ _HORIZON_S = FRAME_DT_S * np.arange(1, FUTURE_STEPS + 1)  # (6,) 0.5 ... 3.0 s
 def track_velocity(obs: dict, window: int = 5) -> np.ndarray:
     """(max_tracks, 2) mean velocity over the last `window` valid steps of each track (0 if unseen)."""
     velocity = obs["tracks"][:, -window:, 3:5].astype(np.float64)
-    valid = obs["tracks_mask"][:, -window:].astype(bool)
-    # The first valid step of a track has no previous one to difference against.
-    moving = valid & (np.abs(velocity).sum(axis=-1) > 0)
-    count = np.maximum(moving.sum(axis=1, keepdims=True), 1)
-    return np.where(moving[..., None], velocity, 0.0).sum(axis=1) / count
+    mask = obs["tracks_mask"][:, -window - 1 :].astype(bool)
+    # A step's velocity is a difference with the step before: both must exist.
+    known = mask[:, 1:] & mask[:, :-1]
+    count = np.maximum(known.sum(axis=1, keepdims=True), 1)
+    return np.where(known[..., None], velocity, 0.0).sum(axis=1) / count
 
 
 class StaticForecaster:
     """Every track stays where it is, all modes equal."""
 
     def __init__(self, num_modes: int = 5):
+        if not isinstance(num_modes, int) or num_modes < 1:
+            raise ValueError(f"num_modes must be an integer >= 1, got {num_modes!r}")
         self.num_modes = num_modes
 
     def predict(self, obs: dict) -> dict:

@@ -96,7 +96,7 @@ def test_episode_runs_over_the_protocol_frames_and_terminates():
     scene = env.unwrapped.scene
     frames = [i["frame"] for i in infos]
     assert frames == list(range(len(frames)))
-    assert [i["sweep"] for i in infos[:-1]] == [5 * f for f in frames[:-1]]
+    assert [i["sweep"] for i in infos] == [5 * f for f in frames]
     assert len(rewards) == 31 == (scene.num_sweeps - 1) // 5
     assert all(isinstance(r, float) and 0.0 <= r <= 1.0 for r in rewards)
     metrics = infos[-1]["episode_metrics"]
@@ -119,11 +119,23 @@ def test_targets_carry_matched_ground_truth_futures():
         ok = t["future_mask"][:n]
         assert ok[t["matched"][:n]].any()
         assert (t["gt_class"][:n][t["matched"][:n]] == obs["track_class"][:n][t["matched"][:n]]).all()
-        # A future's first step lies within a 0.5 s move of the track's current position.
-        has = t["matched"][:n] & ok[:, 0]
-        step = np.linalg.norm(t["future"][:n][has, 0] - obs["tracks"][:n][has, -1, :2], axis=1)
-        assert (step < 15.0).all()
-        assert (t["future_10hz_mask"][:n].sum(axis=1) >= ok.sum(axis=1)).all()
+        # The 2 Hz future is the matched object's box 0.5 s, 1 s, ... later, in the current ego frame.
+        inner = env.unwrapped
+        scene, sweep = inner.scene, info["sweep"]
+        ego_xy, ego_yaw = inner._ego_pose(sweep)
+        from v4c_env.env import _to_ego
+
+        rows = np.flatnonzero(t["matched"][:n] & ok[:, 0])
+        assert rows.size
+        for row in rows[:10]:
+            track = np.flatnonzero(np.linalg.norm(
+                scene.boxes[sweep, :, :2] - inner._tracks.boxes[inner._slot_rows[row], :2], axis=1
+            ) < 0.3)  # fmt: skip
+            expected = _to_ego(scene.boxes[sweep + 5, :, :2], ego_xy, ego_yaw)[track]
+            assert np.min(np.linalg.norm(expected - t["future"][row, 0], axis=1)) < 1e-4
+        # The 10 Hz future passes through the 2 Hz one wherever both exist.
+        both = t["future_mask"][:n] & t["future_10hz_mask"][:n, 4::5]
+        np.testing.assert_allclose(t["future_10hz"][:n, 4::5][both], t["future"][:n][both], atol=1e-4)
 
 
 def test_mean_reward_ranks_forecasters_like_episode_map():
@@ -196,6 +208,9 @@ def test_bad_actions_name_the_field():
         r"scores'\] contains NaN": {**good, "scores": np.full_like(good["scores"], np.inf)},
         "negative": {**good, "scores": -good["scores"]},
         "all zero for live track slot 0": {**good, "scores": np.zeros_like(good["scores"])},
+        "above 1": {**good, "scores": good["scores"] * 10},
+        "exceeds trajectory_bound_m": {**good, "trajectories": good["trajectories"] + 1e6},
+        "is not an array": {**good, "scores": [[0.5], [0.5, 0.5]]},
     }
     for message, action in cases.items():
         with pytest.raises(ValueError, match=message):
@@ -218,6 +233,13 @@ def test_bad_configuration_lists_valid_keys():
         EnvConfig(scenes="kitti:train")
     with pytest.raises(ValueError, match="unknown reset options"):
         V4CForecastEnv(num_scenes=1).reset(options={"scene": 0})
+    for bad in (-1, 1, 1.5, "a"):
+        with pytest.raises(ValueError, match="scene_index"):
+            V4CForecastEnv(num_scenes=1).reset(options={"scene_index": bad})
+    with pytest.raises(ValueError, match="scenes must be"):
+        EnvConfig(scenes=5)
+    with pytest.raises(ValueError, match="trajectory_bound_m"):
+        EnvConfig(trajectory_bound_m=True)
 
 
 def test_vector_envs_and_pickling():
@@ -240,7 +262,7 @@ def test_vector_envs_and_pickling():
 def test_rgb_array_render_and_record_video(tmp_path):
     pytest.importorskip("moviepy")
     env = gym.make("V4CForecast-v0", render_mode="rgb_array", **SMALL)
-    env = gym.wrappers.RecordVideo(env, str(tmp_path), episode_trigger=lambda e: True, disable_logger=True)
+    env = gym.wrappers.RecordVideo(env, str(tmp_path / "videos"), episode_trigger=lambda e: True, disable_logger=True)
     obs, _ = env.reset(seed=0)
     frame = env.render()
     assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
@@ -248,7 +270,7 @@ def test_rgb_array_render_and_record_video(tmp_path):
     for _ in range(3):
         obs, *_ = env.step(ConstantVelocityForecaster().predict(obs))
     env.close()
-    assert list(tmp_path.glob("*.mp4"))
+    assert list((tmp_path / "videos").glob("*.mp4"))
 
 
 def _rss_bytes() -> int:
@@ -293,6 +315,14 @@ def test_class_ids_of_tracks_are_categories():
     obs, _ = env.reset(seed=2)
     n = int(obs["track_valid"].sum())
     assert set(obs["track_class"][:n].tolist()) <= set(CATEGORY_TO_ID.values())
+
+
+def test_scenes_with_the_same_id_keep_their_own_maps():
+    base = synthetic.generate_scene("val", 1, synthetic.SyntheticWorldConfig(num_sweeps=11))
+    bare = Scene(**{**base.__dict__, "map": SceneMap.empty()})
+    env = gym.make("V4CForecast-v0", scenes=[base, bare])
+    assert env.reset(seed=0, options={"scene_index": 0})[0]["map_mask"].any()
+    assert not env.reset(seed=0, options={"scene_index": 1})[0]["map_mask"].any()
 
 
 def test_empty_map_and_no_map():

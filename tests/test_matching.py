@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from v4c_env.matching import STRATEGIES, distances, match
+from v4c_env.matching import STRATEGIES, assign, distances, match
 
 
 def still(points, h=4):
@@ -93,6 +93,35 @@ def test_one_to_one_is_an_optimal_matching(track_points, gt_points):
     got = (int(result.matched.sum()), -float(result.distance[result.matched].sum()))
     assert got[0] == best[0]
     assert got[1] == pytest.approx(best[1], abs=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 4), st.integers(0, 4), st.integers(1, 6), st.integers(0, 2**31 - 1))
+def test_past_distance_is_the_mean_over_shared_steps(p, g, h, seed):
+    rng = np.random.default_rng(seed)
+    track_xy, gt_xy = rng.normal(0, 2, (p, h, 2)), rng.normal(0, 2, (g, h, 2))
+    track_mask, gt_mask = rng.random((p, h)) < 0.7, rng.random((g, h)) < 0.7
+    d = distances(track_xy, track_mask, gt_xy, gt_mask, "past")
+    for i in range(p):
+        for j in range(g):
+            shared = track_mask[i] & gt_mask[j]
+            if shared.any():
+                expected = np.mean(np.linalg.norm(track_xy[i, shared] - gt_xy[j, shared], axis=1))
+                assert d[i, j] == pytest.approx(expected, rel=1e-12)
+            else:
+                assert np.isinf(d[i, j])
+    for strategy in ("one_to_one_past", "many_to_one_past"):
+        m = match(track_xy, track_mask, gt_xy, gt_mask, strategy)
+        assert (m.distance[m.matched] < 2.0).all()
+
+
+def test_mismatched_histories_are_named():
+    tracks, tmask = still([[0.0, 0.0]], h=3)
+    gt, gmask = still([[0.0, 0.0]], h=4)
+    with pytest.raises(ValueError, match="histories disagree"):
+        distances(tracks, tmask, gt, gmask, "past")
+    with pytest.raises(ValueError, match="cardinality"):
+        assign(np.zeros((0, 0)), "all_to_all")
 
 
 @settings(max_examples=80, deadline=None)

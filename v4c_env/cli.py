@@ -27,6 +27,8 @@ def _dump_json(obj) -> str:
 
 
 def _world_stats(args) -> None:
+    if args.scenes < 1:
+        raise ValueError(f"--scenes must be >= 1, got {args.scenes}")
     from v4c_env.worlds import synthetic
     from v4c_env.worlds.stats import format_table, world_stats
 

@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from v4c_env.matching import STRATEGIES, assign, distances
+from v4c_env.matching import STRATEGIES, assign, distances, split_strategy
 from v4c_env.metrics.forecasting import GroundTruthAgents, PredictionArrays, evaluate_arrays
 from v4c_env.perception.config import PerceptionConfig
 from v4c_env.perception.detector import detect_scene
@@ -23,6 +23,8 @@ MAP_TYPES = ("lane_centerline", "lane_boundary", "crosswalk")
 REWARDS = ("frame_map",)
 FUTURE_10HZ = FUTURE_STEPS * FRAME_STRIDE
 POSITION_BOUND_M = 1.0e4
+# The AV2 ego vehicle (a Ford Fusion): length, width, height in metres, for the ego's features.
+EGO_SIZE_M = (4.9, 1.9, 1.7)
 
 
 @dataclass(frozen=True)
@@ -68,10 +70,10 @@ class EnvConfig:
     def __post_init__(self) -> None:
         if isinstance(self.scenes, str):
             parse_spec(self.scenes)
-        else:
+        elif isinstance(self.scenes, (list, tuple)) and self.scenes and all(isinstance(s, Scene) for s in self.scenes):
             object.__setattr__(self, "scenes", tuple(self.scenes))
-            if not self.scenes or not all(isinstance(s, Scene) for s in self.scenes):
-                raise ValueError("scenes must be a spec string or a non-empty sequence of Scene")
+        else:
+            raise ValueError(f"scenes must be a spec string or a non-empty sequence of Scene, got {type(self.scenes).__name__}")
         if not isinstance(self.perception, (str, PerceptionConfig)):
             raise ValueError("perception must be a preset name or a PerceptionConfig")
         if isinstance(self.perception, str):
@@ -98,7 +100,8 @@ class EnvConfig:
             raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
         for name in ("map_radius_m", "matching_threshold_m", "max_range_m", "trajectory_bound_m"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+            number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+            if not (number and np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
         if not isinstance(self.include_map, bool):
             raise ValueError(f"include_map must be a bool, got {self.include_map!r}")
@@ -206,7 +209,8 @@ class V4CForecastEnv(gym.Env):
         self._perception = self.config.perception_config
         self._tracker = Tracker(TrackerConfig(history=self.config.history_steps))
         self._scene: Scene | None = None
-        self._map_cache: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._map_of = None  # the SceneMap whose polylines self._map holds
+        self._map = None
         self.observation_space = self._observation_space()
         self.action_space = self._action_space()
 
@@ -260,6 +264,8 @@ class V4CForecastEnv(gym.Env):
             raise ValueError(f"unknown reset options {sorted(options)}; valid options: ['scene_index']")
         if index is None:
             index = int(self.np_random.integers(len(self._source)))
+        elif isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < len(self._source):
+            raise ValueError(f"options['scene_index'] must be an integer in 0..{len(self._source) - 1}, got {index!r}")
         scene = self._source[int(index)]
         perception_rng = np.random.default_rng(self.np_random.integers(2**63))
         self._scene = scene
@@ -269,7 +275,8 @@ class V4CForecastEnv(gym.Env):
         self._last_frame = int(np.flatnonzero(has_future)[-1]) if has_future.any() else 0
         self._episode_gt = GroundTruthAgents.from_forecast_frames(self._frames, scene.class_ids)
         self._episode_predictions: list[PredictionArrays] = []
-        self._map = self._scene_map(scene) if self.config.include_map else None
+        if self.config.include_map and self._map_of is not scene.map:
+            self._map, self._map_of = self._scene_map(scene), scene.map
         self._gt_xy = np.where(scene.valid[..., None], scene.boxes[..., :2], 0.0)
         self._tracker.reset()
         self._sweep = -1
@@ -292,8 +299,7 @@ class V4CForecastEnv(gym.Env):
 
         self._frame += 1
         terminated = self._frame > self._last_frame
-        if not terminated:
-            self._advance_to(self._frame * FRAME_STRIDE)
+        self._advance_to(self._frame * FRAME_STRIDE)
         obs = self._observe()
         info = self._info()
         info["frame_metrics"] = _headline(frame_summary)
@@ -344,7 +350,8 @@ class V4CForecastEnv(gym.Env):
     # ------------------------------------------------------------------ perception
 
     def _advance_to(self, sweep: int) -> None:
-        sweep = min(sweep, self._scene.num_sweeps - 1)
+        if sweep >= self._scene.num_sweeps:  # only a scene whose futures end at its last sweep
+            sweep = self._scene.num_sweeps - 1
         while self._sweep < sweep:
             self._sweep += 1
             self._tracks = self._tracker.step(self._detections[self._sweep])
@@ -365,7 +372,7 @@ class V4CForecastEnv(gym.Env):
         c = self.config
         h = c.history_steps
         ego_xy, ego_yaw = self._ego_pose(self._sweep)
-        slots, _ = self._slots()
+        slots, self._overflow = self._slots()
         self._slot_rows = slots
         n = len(slots)
         tracks = self._tracks
@@ -395,7 +402,7 @@ class V4CForecastEnv(gym.Env):
         s = np.clip(sweeps, 0, None)
         ego_box = np.zeros((1, h, 7))
         ego_box[0, :, :3] = self._scene.ego_translation[s]
-        ego_box[0, :, 3:6] = (4.9, 1.9, 1.7)
+        ego_box[0, :, 3:6] = EGO_SIZE_M
         ego_box[0, :, 6] = self._scene.ego_yaw[s]
         obs = {
             "tracks": obs_tracks,
@@ -413,20 +420,17 @@ class V4CForecastEnv(gym.Env):
 
     def _scene_map(self, scene: Scene):
         """All map polylines of the scene resampled to map_points: (M, P, 2) city frame, mask, type."""
-        key = scene.scene_id
-        if key not in self._map_cache:
-            m = scene.map
-            groups = ((m.lanes, 0), (m.lane_left_boundaries, 1), (m.lane_right_boundaries, 1), (m.crosswalks, 2))
-            points, types = [], []
-            for polylines, kind in groups:
-                for line, ok in zip(polylines.points, polylines.mask):
-                    xy = line[ok, :2]
-                    if len(xy) >= 2:
-                        points.append(_resample(xy, self.config.map_points))
-                        types.append(kind)
-            p = np.array(points).reshape(-1, self.config.map_points, 2)
-            self._map_cache = {key: (p, np.ones(p.shape[:2], bool), np.array(types, np.int64))}
-        return self._map_cache[key]
+        m = scene.map
+        groups = ((m.lanes, 0), (m.lane_left_boundaries, 1), (m.lane_right_boundaries, 1), (m.crosswalks, 2))
+        points, types = [], []
+        for polylines, kind in groups:
+            for line, ok in zip(polylines.points, polylines.mask):
+                xy = line[ok, :2]
+                if len(xy) >= 2:
+                    points.append(_resample(xy, self.config.map_points))
+                    types.append(kind)
+        p = np.array(points).reshape(-1, self.config.map_points, 2)
+        return p, np.ones(p.shape[:2], bool), np.array(types, np.int64)
 
     def _map_near(self, ego_xy, ego_yaw) -> dict:
         c = self.config
@@ -448,7 +452,6 @@ class V4CForecastEnv(gym.Env):
 
     def _info(self) -> dict:
         c = self.config
-        slots, overflow = self._slots()
         sweep = self._sweep
         h = c.history_steps
         info = {
@@ -456,7 +459,7 @@ class V4CForecastEnv(gym.Env):
             "sweep": sweep,
             "timestamp_ns": int(self._scene.timestamps_ns[sweep]),
             "num_tracks": len(self._tracks),
-            "overflow": overflow,
+            "overflow": self._overflow,
         }
         scene = self._scene
         lo = sweep - h + 1
@@ -466,10 +469,8 @@ class V4CForecastEnv(gym.Env):
         gt_valid = np.zeros((scene.num_tracks, h), bool)
         gt_xy[:, ok] = self._gt_xy[gt_sweeps[ok]].transpose(1, 0, 2)
         gt_valid[:, ok] = scene.valid[gt_sweeps[ok]].T
-        # Only objects present now can be targets: a track must follow something that exists.
-        present = scene.valid[sweep]
-        gt_valid &= present[:, None]
-        candidates = np.flatnonzero(present)
+        # Targets are the protocol's objects: annotated and seen by the LiDAR now.
+        candidates = np.flatnonzero(scene.valid[sweep] & (scene.visibility[sweep] > 0))
 
         future, future_mask, f10, f10_mask = self._gt_futures(candidates)
         ego_xy, ego_yaw = self._ego_pose(sweep)
@@ -479,7 +480,7 @@ class V4CForecastEnv(gym.Env):
             for over in ("t0", "past")
         }
         for strategy in STRATEGIES:
-            cardinality, over = strategy.rsplit("_", 1)
+            cardinality, over = split_strategy(strategy)
             m = assign(by_distance[over], cardinality, c.matching_threshold_m)
             t = _empty_targets(c.max_tracks)
             rows = np.flatnonzero(m.matched)
@@ -496,22 +497,25 @@ class V4CForecastEnv(gym.Env):
         return info
 
     def _gt_futures(self, tracks: np.ndarray):
-        """2 Hz futures (the protocol's, when the current sweep is a frame) and 10 Hz futures of `tracks`."""
+        """Futures of scene `tracks` from the current frame.
+
+        2 Hz: the protocol's (visible at each frame, stopping at the first gap). 10 Hz: the annotated
+        boxes of the next 30 sweeps, stopping at the first sweep without one; boxes the LiDAR misses
+        for a moment (occluded, still annotated) are kept, as they are where the object really is.
+        """
         scene = self._scene
         sweep = self._sweep
         n = len(tracks)
-        future = np.zeros((n, FUTURE_STEPS, 2))
-        future_mask = np.zeros((n, FUTURE_STEPS), bool)
-        if sweep % FRAME_STRIDE == 0:
-            f = sweep // FRAME_STRIDE
-            future = self._frames.future_xy[f, tracks]
-            future_mask = self._frames.future_mask[f, tracks]
+        f = sweep // FRAME_STRIDE
+        future = self._frames.future_xy[f, tracks]
+        future_mask = self._frames.future_mask[f, tracks]
         later = sweep + 1 + np.arange(FUTURE_10HZ)
         inside = later < scene.num_sweeps
         f10 = np.zeros((n, FUTURE_10HZ, 2))
         f10_mask = np.zeros((n, FUTURE_10HZ), bool)
         f10[:, inside] = self._gt_xy[later[inside]][:, tracks].transpose(1, 0, 2)
         f10_mask[:, inside] = scene.valid[later[inside]][:, tracks].T
+        f10_mask = np.cumprod(f10_mask, axis=1).astype(bool)
         return future, future_mask, f10, f10_mask
 
     # ------------------------------------------------------------------ action and reward
@@ -528,7 +532,10 @@ class V4CForecastEnv(gym.Env):
         ):
             value = action[name]
             if not isinstance(value, np.ndarray):
-                value = np.asarray(value)
+                try:
+                    value = np.asarray(value)
+                except ValueError as error:
+                    raise ValueError(f"action['{name}'] is not an array: {error}") from None
             if value.shape != shape:
                 raise ValueError(f"action['{name}'] has shape {value.shape}, expected {shape}")
             if value.dtype.kind != "f":
@@ -538,6 +545,14 @@ class V4CForecastEnv(gym.Env):
                 raise ValueError(f"action['{name}'] contains NaN or infinity (track slot {slot})")
             out.append(value.astype(np.float64))
         trajectories, scores = out
+        if (np.abs(trajectories) > c.trajectory_bound_m).any():
+            slot = int(np.argwhere(np.abs(trajectories) > c.trajectory_bound_m)[0][0])
+            raise ValueError(
+                f"action['trajectories'] exceeds trajectory_bound_m={c.trajectory_bound_m} (track slot {slot})"
+            )
+        if (scores > 1 + 1e-6).any():
+            slot = int(np.argwhere(scores > 1 + 1e-6)[0][0])
+            raise ValueError(f"action['scores'] is above 1 (track slot {slot})")
         if (scores < 0).any():
             slot = int(np.argwhere(scores < 0)[0][0])
             raise ValueError(f"action['scores'] is negative (track slot {slot})")

@@ -61,6 +61,16 @@ def distances(
         gt_mask: (G, H) bool.
         over: "t0" (the last step only) or "past" (mean over the steps both exist at).
     """
+    p, g = len(track_xy), len(gt_xy)
+    for name, value, n in (("track_xy", track_xy, p), ("gt_xy", gt_xy, g)):
+        if np.ndim(value) != 3 or np.shape(value)[2] != 2:
+            raise ValueError(f"{name} must have shape (n, H, 2), got {np.shape(value)}")
+    h = track_xy.shape[1]
+    if gt_xy.shape[1] != h or np.shape(track_mask) != (p, h) or np.shape(gt_mask) != (g, h):
+        raise ValueError(
+            f"histories disagree: track_xy {track_xy.shape}, track_mask {np.shape(track_mask)}, "
+            f"gt_xy {gt_xy.shape}, gt_mask {np.shape(gt_mask)}"
+        )
     if over == "t0":
         d = np.linalg.norm(track_xy[:, None, -1] - gt_xy[None, :, -1], axis=-1)
         ok = track_mask[:, None, -1] & gt_mask[None, :, -1]
@@ -85,14 +95,15 @@ def match(
     threshold_m: float = DEFAULT_THRESHOLD_M,
 ) -> Match:
     """Match tracks to ground truth with one of `STRATEGIES` (shapes as in `distances`)."""
-    cardinality, over = _split(strategy)
+    cardinality, over = split_strategy(strategy)
     p, g = track_xy.shape[0], gt_xy.shape[0]
     if p == 0 or g == 0:
         return assign(np.full((p, g), np.inf), cardinality, threshold_m)
     return assign(distances(track_xy, track_mask, gt_xy, gt_mask, over), cardinality, threshold_m)
 
 
-def _split(strategy: str) -> tuple[str, str]:
+def split_strategy(strategy: str) -> tuple[str, str]:
+    """("one_to_one" | "many_to_one", "t0" | "past") of a strategy name."""
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown matching strategy {strategy!r}; valid strategies: {', '.join(STRATEGIES)}")
     cardinality, over = strategy.rsplit("_", 1)
@@ -101,6 +112,10 @@ def _split(strategy: str) -> tuple[str, str]:
 
 def assign(d: np.ndarray, cardinality: str, threshold_m: float = DEFAULT_THRESHOLD_M) -> Match:
     """Assignment on a (P, G) distance matrix: "one_to_one" or "many_to_one", pairs < threshold_m."""
+    if cardinality not in ("one_to_one", "many_to_one"):
+        raise ValueError(f"cardinality must be 'one_to_one' or 'many_to_one', got {cardinality!r}")
+    if np.ndim(d) != 2:
+        raise ValueError(f"distances must be a (P, G) matrix, got shape {np.shape(d)}")
     p, g = d.shape
     gt_index = np.full(p, -1, dtype=np.int64)
     distance = np.full(p, np.inf)
@@ -113,8 +128,6 @@ def assign(d: np.ndarray, cardinality: str, threshold_m: float = DEFAULT_THRESHO
         gt_index[ok] = best[ok]
         distance[ok] = d[np.arange(p), best][ok]
         return Match(gt_index, distance)
-    if cardinality != "one_to_one":
-        raise ValueError(f"cardinality must be 'one_to_one' or 'many_to_one', got {cardinality!r}")
     # Only tracks and objects with an allowed pair take part; forbidden pairs cost more than any set
     # of allowed ones, so the solver never trades an allowed match for them.
     rows_in = np.flatnonzero(allowed.any(axis=1))

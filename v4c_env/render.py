@@ -1,7 +1,7 @@
 """Bird's-eye-view rendering of the environment's current frame (`render_mode="rgb_array"`).
 
-Map polylines in grey, ground-truth boxes in green, tracks in blue, the last forecasts in orange
-(the top-scored mode thicker), all in the ego frame with the ego at the centre, heading right.
+Map polylines in grey, ground-truth boxes in green, tracks in blue, the previous step's forecasts in
+orange (the top-scored mode thicker), all in the ego frame with the ego at the centre, heading right.
 """
 
 from __future__ import annotations

@@ -54,7 +54,7 @@ class SB3View(gym.Wrapper):
         self._current_xy = np.zeros((traj[0], 2), np.float32)
 
     def _convert(self, obs: dict):
-        self._current_xy = obs["tracks"][:, -1, :2]
+        self._current_xy = obs["tracks"][:, -1, :2].copy()
         flat = {k: np.asarray(obs[k], np.float32).ravel() for k in self._keys}
         return np.concatenate([flat[k] for k in self._keys]) if self.flatten else flat
 
@@ -152,12 +152,19 @@ class FocalAgentView(gym.Wrapper):
             raise ValueError("step() called before reset()")
         if self._done:
             raise ValueError("step() called after the episode ended; call reset()")
+        # Checked before it joins the frame's action, so a bad one leaves the frame as it was.
         for name in ("trajectories", "scores"):
             value = np.asarray(action[name])
             expected = self.action_space[name].shape
             if value.shape != expected:
                 raise ValueError(f"action['{name}'] has shape {value.shape}, expected {expected}")
-            self._pending[name][self._slot] = value
+            if value.dtype.kind != "f" or not np.isfinite(value).all():
+                raise ValueError(f"action['{name}'] must be finite floats")
+        scores = np.asarray(action["scores"])
+        if (scores < 0).any() or not (scores > 0).any():
+            raise ValueError("action['scores'] must be >= 0 with at least one positive")
+        for name in ("trajectories", "scores"):
+            self._pending[name][self._slot] = action[name]
         self._slot += 1
         if self._slot < int(self._obs["track_valid"].sum()):
             return self._focal(), 0.0, False, False, self._info
@@ -170,19 +177,24 @@ class FocalAgentView(gym.Wrapper):
 class NoiseSchedule(gym.Wrapper):
     """Draws each episode's perception noise level uniformly from `noise_levels` = (low, high).
 
-    The base is a preset (or a PerceptionConfig); `noise_level` multiplies its miss odds,
-    localisation noise, false positives, yaw flips and class confusion. The draw uses the wrapper's
-    own generator, seeded by `reset(seed=...)`, and is reported as `info["noise_level"]`.
+    The base is the environment's own perception configuration (or the preset / PerceptionConfig
+    given as `base`); `noise_level` multiplies its miss odds, localisation noise, false positives, yaw
+    flips and class confusion. The draw uses the wrapper's own generator, seeded by
+    `reset(seed=...)` (unseeded until then, as Gymnasium's own generators are), and is reported as
+    `info["noise_level"]`.
     """
 
     def __init__(self, env: gym.Env, noise_levels: tuple[float, float] = (0.5, 2.0),
-                 base: str | PerceptionConfig = "valeo4cast"):  # fmt: skip
+                 base: str | PerceptionConfig | None = None):  # fmt: skip
         super().__init__(env)
         low, high = noise_levels
         if not 0 <= low <= high:
             raise ValueError(f"noise_levels must be (low, high) with 0 <= low <= high, got {noise_levels}")
         self.noise_levels = (float(low), float(high))
-        self.base = base if isinstance(base, PerceptionConfig) else PerceptionConfig.preset(base)
+        if base is None:
+            self.base = env.unwrapped.config.perception_config
+        else:
+            self.base = base if isinstance(base, PerceptionConfig) else PerceptionConfig.preset(base)
         self._rng = np.random.default_rng()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

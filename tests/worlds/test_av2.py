@@ -54,11 +54,17 @@ def copy_log(av2_mini_dir, tmp_path):
     return target
 
 
-def test_missing_directory_and_files_are_named(tmp_path, av2_mini_dir):
+def test_missing_directory_is_named(tmp_path):
+    pytest.importorskip("av2")
     with pytest.raises(FileNotFoundError, match="does not exist"):
         av2_world.load_log(tmp_path / "nope")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        av2_world.load_scenes(tmp_path / "nope")
     with pytest.raises(FileNotFoundError, match="holds no AV2 log"):
         av2_world.load_scenes(tmp_path)
+
+
+def test_missing_files_are_named(tmp_path, av2_mini_dir):
     log = copy_log(av2_mini_dir, tmp_path)
     (log / "city_SE3_egovehicle.feather").unlink()
     with pytest.raises(FileNotFoundError, match="city_SE3_egovehicle.feather is missing"):

@@ -76,6 +76,10 @@ def test_statistics_are_within_the_targets(val_stats):
     assert 25 <= val_stats["objects_per_sweep_within_50m"]["median"] <= 80
 
 
+def test_at_least_20_classes_among_protocol_agents(val_stats):
+    assert len(val_stats["class_fraction"]) >= 20, sorted(val_stats["class_fraction"])
+
+
 def test_all_classes_occur_with_plausible_sizes(val_scenes):
     classes = np.concatenate([s.class_ids for s in val_scenes])
     present = {CATEGORIES[c] for c in np.unique(classes)}
@@ -127,6 +131,12 @@ def test_config_rejects_unknown_and_invalid_values():
         synthetic.SyntheticWorldConfig(parking_occupancy=1.5)
     with pytest.raises(ValueError, match="grid"):
         synthetic.SyntheticWorldConfig(grid=(1, 3))
+    with pytest.raises(ValueError, match="grid must be like"):
+        synthetic.SyntheticWorldConfig(grid=(2.5, 3))
+    with pytest.raises(ValueError, match="block_m must be like"):
+        synthetic.SyntheticWorldConfig(block_m=80.0)
+    with pytest.raises(ValueError, match="num_sweeps must be like"):
+        synthetic.SyntheticWorldConfig(num_sweeps="10")
     with pytest.raises(ValueError, match="split"):
         synthetic.generate_scene("validation", 0)
     short = synthetic.SyntheticWorldConfig.from_dict({"num_sweeps": 20, "grid": [2, 2]})

@@ -83,11 +83,10 @@ def load_log(log_dir: str | Path) -> Scene:
     )
     if len(annotations) == 0:
         raise ValueError(f"{annotations_path} has no annotations")
-    annotations = annotations[annotations["category"].isin(list(CATEGORY_TO_ID))]
-
+    # Sweeps are every annotated timestamp, also one holding only unscored categories, so that the
+    # 2 Hz frames (every 5th sweep) stay those of the official protocol.
     timestamps = np.unique(annotations["timestamp_ns"].to_numpy(np.int64))
-    if timestamps.size == 0:
-        raise ValueError(f"{annotations_path} has no annotation of the 26 competition categories")
+    annotations = annotations[annotations["category"].isin(list(CATEGORY_TO_ID))]
     ego_translation, ego_rotation = _ego_poses(poses, timestamps, poses_path)
 
     uuids, track_index = np.unique(annotations["track_uuid"].to_numpy(str), return_inverse=True)
@@ -223,9 +222,15 @@ def load_map(log_dir: Path) -> SceneMap:
         centrelines.append(avm.get_lane_segment_centerline(segment.id))
         lefts.append(segment.left_lane_boundary.xyz)
         rights.append(segment.right_lane_boundary.xyz)
-        lane_kind.append(LANE_TYPES.index(segment.lane_type.value))
-        left_kind.append(MARK_TYPES.index(segment.left_mark_type.value))
-        right_kind.append(MARK_TYPES.index(segment.right_mark_type.value))
+        try:
+            lane_kind.append(LANE_TYPES.index(segment.lane_type.value))
+            left_kind.append(MARK_TYPES.index(segment.left_mark_type.value))
+            right_kind.append(MARK_TYPES.index(segment.right_mark_type.value))
+        except ValueError:
+            raise ValueError(
+                f"{maps[0]}: lane segment {segment.id} has an unknown lane or mark type "
+                f"({segment.lane_type.value}, {segment.left_mark_type.value}, {segment.right_mark_type.value})"
+            ) from None
 
     max_succ = max((len(s.successors) for s in segments), default=0)
     successors = np.full((len(segments), max(max_succ, 1)), -1, dtype=np.int32)

@@ -103,6 +103,18 @@ class SyntheticWorldConfig:
     lidar_range_m: float = 200.0
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value, default = getattr(self, f.name), f.default
+            if isinstance(default, tuple):
+                ok = isinstance(value, tuple) and len(value) == 2 and all(_is_number(v) for v in value)
+                if ok and isinstance(default[0], int):
+                    ok = all(isinstance(v, (int, np.integer)) for v in value)
+            elif isinstance(default, int):
+                ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+            else:
+                ok = _is_number(value)
+            if not ok:
+                raise ValueError(f"{f.name} must be like {default!r}, got {value!r}")
         if self.num_sweeps < 1:
             raise ValueError(f"num_sweeps must be >= 1, got {self.num_sweeps}")
         if len(self.grid) != 2 or min(self.grid) < 2:
@@ -128,6 +140,10 @@ class SyntheticWorldConfig:
             raise ValueError(f"unknown synthetic world keys {unknown}; valid keys: {', '.join(valid)}")
         fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
         return cls(**fixed)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 def split_seed(split: str, index: int) -> np.random.SeedSequence:
