@@ -220,7 +220,7 @@ class PerceptionConfig:
     localization_noise: float = 1.0
     false_positive_rate: float = 1.0
     models: tuple[DetectorModel, ...] = SEED_MODELS
-    detection_logit_base: float = -0.5
+    detection_logit_base: float = -1.0
     visibility_gain: float = 1.2
     range_gain: float = 2.0
     crowding_gain: float = 0.5
