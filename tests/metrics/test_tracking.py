@@ -171,3 +171,28 @@ def test_tracker_on_av2_valeo4cast(av2_scenes):
     assert oracle["HOTA"] == pytest.approx(1.0) and oracle["id_switches"] == 0
     for values in result["classes"].values():
         assert 0.0 <= values["HOTA"] <= 1.0 and values["num_gt"] > 0
+
+
+def test_equals_official_evaluate_when_ordered(av2_scenes, tmp_path, monkeypatch):
+    """With logs and frames in the labels' order (where the official bug is silent), the adapter's
+    figures are the official `evaluate`'s, class by class."""
+    from av2.evaluation.tracking.eval import evaluate as official_evaluate
+
+    from v4c_env.perception.config import PerceptionConfig
+    from v4c_env.perception.detector import detect_scene
+    from v4c_env.perception.tracker import run_tracker
+
+    config = PerceptionConfig.preset("valeo4cast")
+    tracks = [run_tracker(detect_scene(s, config, np.random.default_rng(i))).sweeps for i, s in enumerate(av2_scenes)]
+    ours = evaluate_tracking(av2_scenes, tracks, sweeps=SWEEPS)
+
+    labels = {s.scene_id: ground_truth_frames(s, SWEEPS) for s in sorted(av2_scenes, key=lambda s: s.scene_id)}
+    predictions = {s.scene_id: track_frames(s, tr, SWEEPS) for s, tr in sorted(zip(av2_scenes, tracks), key=lambda p: p[0].scene_id)}
+    monkeypatch.chdir(tmp_path)
+    res, tuned, _ = official_evaluate(predictions, labels, "HOTA", 50, None, "out/result.json")
+    combined = res["TrackEvalDataset"]["TRACKER"]["COMBINED_SEQ"]
+    for name, values in ours["classes"].items():
+        assert values["HOTA"] == pytest.approx(float(np.mean(combined[name]["HOTA"]["HOTA"])), abs=1e-12)
+        assert values["HOTA"] == pytest.approx(tuned[name], abs=1e-12)
+        assert values["MOTA"] == pytest.approx(float(combined[name]["CLEAR"]["MOTA"]), abs=1e-12)
+        assert values["id_switches"] == int(combined[name]["CLEAR"]["IDSW"])
