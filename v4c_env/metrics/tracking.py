@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import warnings
 from typing import Any, Protocol, Sequence
 
 import numpy as np
@@ -54,7 +55,11 @@ class TrackFrame(Protocol):
 
 def _require_av2():
     try:
-        import av2.evaluation.tracking.eval  # noqa: F401
+        # av2 probes numpy aliases removed long ago at import time; its FutureWarnings say nothing
+        # about the caller's data.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            import av2.evaluation.tracking.eval  # noqa: F401
     except ImportError as error:
         raise ImportError('tracking metrics need the av2 extra and trackeval: pip install "v4c-env[av2]"') from error
 
