@@ -433,3 +433,35 @@ def test_noise_level_moves_hota_monotonically(av2_scenes):
     scenes = [_prefix(s, 60) for s in av2_scenes]
     hota = [evaluate_config(scenes, PerceptionConfig(noise_level=k))["HOTA"] for k in (0.25, 1.0, 2.5)]
     assert hota[0] > hota[1] > hota[2]
+
+
+# --- the report ---------------------------------------------------------------------------------
+
+
+def test_report_cli_prints_one_json_object(capsys, av2_mini_dir):
+    import json
+
+    pytest.importorskip("v4c_env.worlds.synthetic")
+    pytest.importorskip("trackeval")
+    from v4c_env.cli import main
+
+    assert main(["perception-report", "--presets", "oracle", "--scenes", "1", "--av2", str(av2_mini_dir), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report) == {"synthetic", "av2"}
+    for source in report.values():
+        assert set(source) == {"oracle"}
+        assert set(source["oracle"]) == {"CDS", "AP", "HOTA", "MOTA", "id_switches"}
+        assert source["oracle"]["CDS"] == 1.0 and source["oracle"]["HOTA"] > 0.8
+
+
+def test_report_rejects_unknown_presets(capsys):
+    from v4c_env.cli import main
+    from v4c_env.perception.report import format_table, parse_presets
+
+    assert parse_presets("clean, oracle,clean") == ("clean", "oracle")
+    with pytest.raises(ValueError, match="valid presets"):
+        parse_presets("clean,perfect")
+    assert main(["perception-report", "--presets", "perfect"]) == 2
+    assert "valid presets: oracle, clean, valeo4cast, noisy, severe" in capsys.readouterr().err
+    table = format_table({"av2": {"oracle": {"CDS": 1.0, "AP": 1.0, "HOTA": float("nan"), "MOTA": 0.5, "id_switches": 3}}})
+    assert "oracle" in table and "nan" in table and "id_switches" in table

@@ -96,15 +96,17 @@ def run_report(
 def format_table(report: dict[str, dict[str, dict[str, float]]]) -> str:
     """A plain-text table per scene source."""
 
+    width = 2 + max(len(f) for f in REPORT_FIELDS)
+
     def cell(value) -> str:
         if isinstance(value, int):
-            return f"{value:>11d}"
-        return f"{'nan':>11}" if value is None or not math.isfinite(value) else f"{value:>11.3f}"
+            return f"{value:>{width}d}"
+        return f"{'nan':>{width}}" if value is None or not math.isfinite(value) else f"{value:>{width}.3f}"
 
     lines = []
     for source, rows in report.items():
         lines.append(f"{source}")
-        lines.append(f"  {'preset':<12}" + "".join(f"{f:>11}" for f in REPORT_FIELDS))
+        lines.append(f"  {'preset':<12}" + "".join(f"{f:>{width}}" for f in REPORT_FIELDS))
         for preset, values in rows.items():
             lines.append(f"  {preset:<12}" + "".join(cell(values[f]) for f in REPORT_FIELDS))
     return "\n".join(lines)
