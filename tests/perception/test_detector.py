@@ -465,3 +465,9 @@ def test_report_rejects_unknown_presets(capsys):
     assert "valid presets: oracle, clean, valeo4cast, noisy, severe" in capsys.readouterr().err
     table = format_table({"av2": {"oracle": {"CDS": 1.0, "AP": 1.0, "HOTA": float("nan"), "MOTA": 0.5, "id_switches": 3}}})
     assert "oracle" in table and "nan" in table and "id_switches" in table
+
+
+def test_hidden_objects_are_never_certain():
+    config, model = PerceptionConfig(noise_level=0.0), PerceptionConfig().models[0]
+    p = detection_probability(config, model, np.array([VEHICLE, VEHICLE]), np.array([0.0, 50.0]), np.array([10.0, 10.0]))
+    assert p[1] == 1.0 and p[0] == pytest.approx(config.hidden_detection_prob)

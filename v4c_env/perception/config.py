@@ -158,7 +158,8 @@ class PerceptionConfig:
 
     User knobs (1.0 = calibrated; all >= 0):
         noise_level: overall multiplier of miss odds, localisation noise, false positives, yaw flips
-            and class confusion. 0 leaves only what no detector can see (outside its grid, no points).
+            and class confusion. 0 leaves only the limits of sensing: nothing outside a model's
+            grid is seen, and objects without points are found at `hidden_detection_prob`.
         miss_rate: multiplier of the odds of missing a detectable object.
         localization_noise: multiplier of centre, size and yaw noise.
         false_positive_rate: multiplier of clutter and ghost intensity.

@@ -269,8 +269,8 @@ def detection_probability(
 
     logit = base + class + visibility_gain * log1p(points) - range_gain * (range / 50) ** range_power
     - crowding_gain * log1p(neighbours) + model bonus;
-    objects with no point get `hidden_detection_prob` times that; then the odds of a miss are
-    multiplied by `miss_rate * noise_level`.
+    the odds of a miss are multiplied by `miss_rate * noise_level`; objects with no point then get
+    `hidden_detection_prob` times that.
     """
     logit = (
         config.detection_logit_base
@@ -281,10 +281,11 @@ def detection_probability(
         + model.logit_bonus
     )
     p = expit(logit)
-    p = np.where(points > 0, p, p * config.hidden_detection_prob)
     k = config.effective_miss_odds
     denom = p + k * (1.0 - p)
-    return np.divide(p, denom, out=np.zeros_like(p), where=denom > 0)
+    p = np.divide(p, denom, out=np.zeros_like(p), where=denom > 0)
+    # After the odds scaling, so that no noise setting makes an object without points certain.
+    return np.where(points > 0, p, p * config.hidden_detection_prob)
 
 
 def simulate_model(
