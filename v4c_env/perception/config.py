@@ -164,11 +164,11 @@ class PerceptionConfig:
         localization_noise: multiplier of centre, size and yaw noise.
         false_positive_rate: multiplier of clutter and ghost intensity.
 
-    Range enters every term below as far = (r / 50 m) ** range_power, r the 2-D range from the ego
-    (written r / 50 for range_power 1).
+    Range enters every term below as far = (r / 50 m) ** range_power, r the 2-D range from the
+    ego; sparse = 1 / sqrt(1 + points), points the object's LiDAR points (`Scene.visibility`).
 
-    Detection probability (logit = base + class + vis_gain * log1p(points) - range_gain * r / 50 m
-    - crowding_gain * log1p(neighbours within 1.5 m) + model bonus; r the 2-D range from the ego):
+    Detection probability (logit = base + class + visibility_gain * log1p(points) - range_gain * far
+    - crowding_gain * log1p(neighbours within 1.5 m) + model bonus):
         oracle: ground truth, score 1, nothing else is simulated.
         models: the simulated detectors, ensembled.
         detection_logit_base, visibility_gain, range_gain, crowding_gain: see the logit above.
@@ -180,13 +180,13 @@ class PerceptionConfig:
 
     Localisation (standard deviations grow with range and with fewer points):
         centre_sigma_m, centre_sigma_per_50m, centre_sigma_sparse_m: centre error sigma =
-            centre_sigma_m + centre_sigma_per_50m * r / 50 + centre_sigma_sparse_m / sqrt(1 + points).
-        size_sigma_log: log-normal sigma of each size dimension (plus the same range growth, relative).
+            centre_sigma_m + centre_sigma_per_50m * far + centre_sigma_sparse_m * sparse.
+        size_sigma_log: log-normal sigma of each size dimension, times (1 + far + sparse).
         yaw_sigma_rad, yaw_sigma_per_50m, yaw_sigma_sparse_rad: yaw noise like the centre's, times
             the class's ambiguity.
         localization_correlation: AR(1) coefficient per sweep of the error processes.
         yaw_flip_rate: per-sweep probability of entering a heading flipped by pi, times
-            4 / sqrt(1 + points) (well-seen objects show their front).
+            4 * sparse (well-seen objects show their front).
         yaw_flip_exit: per-sweep probability of leaving it.
 
     Classification:
@@ -200,13 +200,14 @@ class PerceptionConfig:
         clutter_range_power: clutter density grows as (grid distance / half-side) ** this.
         clutter_lifetime_sweeps: mean lifetime of a clutter object (static structures are
             hallucinated over several sweeps).
-        ghost_rate: probability that a detected object also yields a ghost box near it (x (1 + r/50)).
+        ghost_rate: probability that a detected object also yields a ghost box near it, times (1 + far).
         ghost_offset_m: sigma of a ghost's offset from its object.
 
     Scores (logistic of a quality):
         score_logit_base, score_visibility_gain, score_range_gain, score_error_gain, score_noise:
-            TP score = sigmoid(base + vis_gain * log1p(points) - range_gain * r / 50
-            - error_gain * |normalised error| + N(0, noise) + model bias).
+            TP score = sigmoid(base + vis_gain * log1p(points) - range_gain * far
+            - error_gain * |normalised error| + class logit / 2 - 0.5 if confused + N(0, noise)
+            + model bias).
         clutter_score_logit: mean score logit of clutter.
         ghost_score_factor: (low, high) range of a ghost's score as a fraction of its object's.
 
