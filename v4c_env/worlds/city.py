@@ -17,6 +17,7 @@ LANE_WIDTH_M = 3.5
 PARKING_WIDTH_M = 2.4
 SIDEWALK_WIDTH_M = 3.5
 CROSSWALK_WIDTH_M = 3.0
+BUILDING_SETBACK_M = 3.0  # from the sidewalk's outer edge
 SAMPLE_M = 1.0  # spacing of the lane points used by the simulation
 
 
@@ -163,8 +164,10 @@ def build_city(
     block_m: tuple[float, float],
     two_lane_share: float,
     parking_share: float,
+    open_block_share: float = 0.0,
 ) -> City:
-    """A grid city of `grid` intersections with block edges drawn uniformly in `block_m`."""
+    """A grid city of `grid` intersections with block edges drawn uniformly in `block_m`; a share
+    `open_block_share` of the blocks are open (parking lots, plazas) and hide nothing."""
     nx, ny = grid
     xs = np.concatenate([[0.0], np.cumsum(rng.uniform(*block_m, size=nx - 1))])
     ys = np.concatenate([[0.0], np.cumsum(rng.uniform(*block_m, size=ny - 1))])
@@ -279,8 +282,9 @@ def build_city(
             y1 = ys[j + 1] - road_hw_x[j + 1] - SIDEWALK_WIDTH_M / 2
             corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]])
             loops.append(resample_by_spacing(corners, SAMPLE_M))
-            inset = SIDEWALK_WIDTH_M / 2 + 1.0
-            buildings.append([x0 + inset, y0 + inset, x1 - inset, y1 - inset])
+            if rng.random() >= open_block_share:
+                inset = SIDEWALK_WIDTH_M / 2 + BUILDING_SETBACK_M
+                buildings.append([x0 + inset, y0 + inset, x1 - inset, y1 - inset])
 
     spots = []
     for road in roads:
@@ -306,7 +310,7 @@ def build_city(
         crosswalk_node=cw_node,
         crosswalk_axis=cw_axis,
         sidewalk_loops=loops,
-        buildings=np.array(buildings),
+        buildings=np.array(buildings).reshape(-1, 4),
         parking_spots=np.array(spots).reshape(-1, 3),
         drivable=drivable,
     )

@@ -59,6 +59,8 @@ CLASS_SIZES: dict[str, tuple[float, float, float]] = {
     "WHEELED_RIDER": (1.0, 0.6, 1.7),
 }
 SIZE_SPREAD = 0.08
+LIDAR_HEIGHT_M = 1.9  # roof-mounted sensors of the AV2 vehicle
+LIDAR_RANGE_EXPONENT = 1.7  # fitted to the points-per-box against range of real AV2 logs
 
 PARKED_MIX = {"REGULAR_VEHICLE": 0.87, "LARGE_VEHICLE": 0.03, "BOX_TRUCK": 0.03, "TRUCK": 0.01,
               "VEHICULAR_TRAILER": 0.01, "MOTORCYCLE": 0.04, "SCHOOL_BUS": 0.01}  # fmt: skip
@@ -83,13 +85,13 @@ class SyntheticWorldConfig:
     block_m: tuple[float, float] = (70.0, 110.0)
     two_lane_share: float = 0.5
     parking_share: float = 0.75
-    parking_occupancy: float = 0.65
-    moving_vehicles_per_lane_km: float = 32.0
+    parking_occupancy: float = 0.55
+    moving_vehicles_per_lane_km: float = 26.0
     pull_out_share: float = 0.03
     pull_in_share: float = 0.03
     lane_change_probability: float = 0.15
     cyclists_per_lane_km: float = 1.2
-    pedestrians_per_sidewalk_km: float = 60.0
+    pedestrians_per_sidewalk_km: float = 45.0
     pedestrian_walking_share: float = 0.55
     pedestrian_crossing_share: float = 0.25
     bollard_rows_per_sidewalk_km: float = 4.0
@@ -99,7 +101,8 @@ class SyntheticWorldConfig:
     ego_speed_m_per_s: tuple[float, float] = (6.0, 12.0)
     signal_cycle_s: tuple[float, float] = (20.0, 32.0)
     annotation_range_m: float = 150.0
-    lidar_points_constant: float = 20000.0
+    lidar_points_constant: float = 7500.0
+    open_block_share: float = 0.15
     lidar_range_m: float = 200.0
 
     def __post_init__(self) -> None:
@@ -164,7 +167,8 @@ def generate_scene(split: str, index: int, config: SyntheticWorldConfig | None =
     """Scene `index` of `split`, deterministic."""
     config = config or SyntheticWorldConfig()
     rng = np.random.default_rng(split_seed(split, index))
-    city = build_city(rng, config.grid, config.block_m, config.two_lane_share, config.parking_share)
+    city = build_city(rng, config.grid, config.block_m, config.two_lane_share, config.parking_share,
+                      config.open_block_share)  # fmt: skip
     world = _populate(city, config, rng)
     return _simulate(world, city, config, rng, scene_id=f"synthetic-{split}-{index:05d}")
 
@@ -676,11 +680,14 @@ def lidar_visibility(
     buildings: np.ndarray,
     points_constant: float,
     max_range_m: float,
+    sensor_height_m: float = LIDAR_HEIGHT_M,
 ) -> np.ndarray:
     """Simulated LiDAR points inside each box of one sweep.
 
-    Points grow with the box's apparent width and height and fall with the square of range; rays
-    blocked by a nearer, taller-than-knee object or a building are lost.
+    Points grow with the box's apparent width and visible height and fall with the square of range.
+    Five rays sweep each object; along a ray, a nearer object casts a shadow whose top is the line
+    from the sensor over that object's roof, so a car behind a car still shows its upper part and a
+    pedestrian its head, while a truck hides what is behind it. Buildings hide everything.
 
     Args:
         ego_xy: (2,); xy: (N, 2); yaw: (N,); size: (N, 3) length, width, height;
@@ -695,22 +702,28 @@ def lidar_visibility(
     view = bearing - yaw
     apparent = np.abs(size[:, 0] * np.sin(view)) + np.abs(size[:, 1] * np.cos(view))
     half_angle = np.arctan2(apparent / 2, r)
+    height = size[:, 2]
 
-    # Five rays across each object; a ray is blocked by a nearer object spanning its bearing.
     fractions = np.linspace(-0.8, 0.8, 5)
     ray_bearing = bearing[:, None] + fractions[None, :] * half_angle[:, None]  # (N, 5)
     # |bearing difference| < half angle  <=>  cos(difference) > cos(half angle), as half angles < pi/2.
     ray_dir = np.stack([np.cos(ray_bearing), np.sin(ray_bearing)], axis=-1)  # (N, 5, 2)
     obj_dir = np.stack([np.cos(bearing), np.sin(bearing)], axis=-1)  # (N, 2)
     covers = ray_dir @ obj_dir.T > np.cos(half_angle)[None, None, :]  # (N, 5, N)
-    nearer = (r[None, :] < r[:, None] - 0.5) & (size[None, :, 2] > 0.5 * np.minimum(size[:, 2], 1.5)[:, None])
-    blocked = (covers & nearer[:, None, :]).any(axis=2)
+    nearer = r[None, :] < r[:, None] - 0.5  # (N target, N occluder)
+    # Height of occluder j's shadow at target i's range.
+    shadow = sensor_height_m + (height[None, :] - sensor_height_m) * (r[:, None] / r[None, :])
+    shadow = np.where(nearer, np.maximum(shadow, 0.0), 0.0)
+    top = np.max(np.where(covers, shadow[:, None, :], 0.0), axis=2)  # (N, 5)
+    seen = np.clip((height[:, None] - top) / height[:, None], 0.0, 1.0)
 
     if len(buildings):
-        end = ego_xy + np.stack([np.cos(ray_bearing), np.sin(ray_bearing)], -1) * (r[:, None, None] - 1.0)
-        blocked |= _segments_hit_boxes(ego_xy, end.reshape(-1, 2), buildings).reshape(blocked.shape)
-    visible = 1.0 - blocked.mean(axis=1)
-    points = points_constant * apparent * np.minimum(size[:, 2], 2.5) / r**2 * visible
+        end = ego_xy + ray_dir * (r[:, None, None] - 1.0)
+        hidden = _segments_hit_boxes(ego_xy, end.reshape(-1, 2), buildings).reshape(seen.shape)
+        seen = np.where(hidden, 0.0, seen)
+    visible = seen.mean(axis=1)
+    # Fewer beams reach far objects, but the returns spread less than the inverse square of range.
+    points = points_constant * apparent * np.minimum(height, 2.5) / r**LIDAR_RANGE_EXPONENT * visible
     return np.where(r < max_range_m, points, 0.0)
 
 
