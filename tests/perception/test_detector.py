@@ -11,6 +11,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from v4c_env.perception.config import PRESETS, DetectorModel, PerceptionConfig
 from v4c_env.perception.detector import detect_scene, detection_probability, oracle_detections
@@ -471,3 +473,44 @@ def test_hidden_objects_are_never_certain():
     config, model = PerceptionConfig(noise_level=0.0), PerceptionConfig().models[0]
     p = detection_probability(config, model, np.array([VEHICLE, VEHICLE]), np.array([0.0, 50.0]), np.array([10.0, 10.0]))
     assert p[1] == 1.0 and p[0] == pytest.approx(config.hidden_detection_prob)
+
+
+def _reference_ensemble(boxes, class_ids, scores, radius_m):
+    """The seed's greedy merge written as the plain loop it describes (the oracle of the fast one)."""
+    out = []
+    for cls in np.unique(class_ids):
+        idx = np.flatnonzero(class_ids == cls)
+        idx = idx[np.argsort(-scores[idx], kind="stable")]
+        taken = np.zeros(len(idx), dtype=bool)
+        for ref in range(len(idx)):
+            if taken[ref]:
+                continue
+            d = np.linalg.norm(boxes[idx, :2] - boxes[idx[ref], :2], axis=1)
+            members = np.flatnonzero(~taken & ((d < radius_m) | (np.arange(len(idx)) == ref)))
+            taken[members] = True
+            rows = idx[members]
+            w = np.maximum(scores[rows], 1e-9)
+            w = w / w.sum()
+            merged = np.empty(7)
+            merged[:6] = w @ boxes[rows, :6]
+            merged[6] = np.arctan2(w @ np.sin(boxes[rows, 6]), w @ np.cos(boxes[rows, 6]))
+            out.append((scores[idx[ref]], cls, merged))
+    out.sort(key=lambda x: -x[0])  # stable: ties keep class, then rank order
+    return np.array([m for _, _, m in out]).reshape(-1, 7), np.array([c for _, c, _ in out]), np.array([s for s, _, _ in out])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(0, 120), st.sampled_from([0.5, 1.0, 2.0]))
+def test_ensemble_equals_the_plain_greedy_loop(seed, n, radius):
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-6, 6, (n, 2))
+    # Clusters of near-duplicates, as three models give, plus ties in score.
+    centres[n // 2 :] = centres[: n - n // 2] + rng.normal(0, 0.4, (n - n // 2, 2))
+    boxes = np.column_stack([centres, rng.normal(0, 1, n), rng.uniform(0.5, 5, (n, 3)), rng.uniform(-np.pi, np.pi, n)])
+    classes = rng.integers(0, 3, n)
+    scores = np.round(rng.random(n), 1)
+    got, got_cls, got_scores, _ = ensemble(boxes, classes, scores, radius)
+    want, want_cls, want_scores = _reference_ensemble(boxes, classes, scores, radius)
+    np.testing.assert_array_equal(got_cls, want_cls)
+    np.testing.assert_array_equal(got_scores, want_scores)
+    np.testing.assert_allclose(got, want, atol=1e-9)

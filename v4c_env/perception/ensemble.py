@@ -60,43 +60,60 @@ def ensemble(
     if not (np.isfinite(radius_m) and radius_m > 0):
         raise ValueError(f"ensemble: radius_m must be > 0, got {radius_m!r}")
 
-    out_boxes, out_classes, out_scores, out_gt = [], [], [], []
-    for cls in np.unique(class_ids):
-        idx = np.flatnonzero(class_ids == cls)
-        # Stable sort so that equal scores keep the input order (deterministic results).
-        idx = idx[np.argsort(-scores[idx], kind="stable")]
-        xy = boxes[idx, :2]
-        neighbours = cKDTree(xy).query_ball_point(xy, r=radius_m, p=2.0, return_sorted=False)
-        taken = np.zeros(len(idx), dtype=bool)
-        for ref in range(len(idx)):
-            if taken[ref]:
-                continue
-            members = np.array([j for j in neighbours[ref] if not taken[j]], dtype=np.int64)
-            # query_ball_point includes the boundary; the merge rule is strict.
-            d = np.linalg.norm(xy[members] - xy[ref], axis=1)
-            members = members[(d < radius_m) | (members == ref)]
-            taken[members] = True
-            rows = idx[members]
-            w = np.maximum(scores[rows], 1e-9)
-            w = w / w.sum()
-            merged = np.empty(7)
-            merged[:6] = w @ boxes[rows, :6]
-            merged[6] = np.arctan2(w @ np.sin(boxes[rows, 6]), w @ np.cos(boxes[rows, 6]))
-            if not np.isfinite(merged[6]) or (
-                abs(w @ np.sin(boxes[rows, 6])) < 1e-12 and abs(w @ np.cos(boxes[rows, 6])) < 1e-12
-            ):
-                merged[6] = boxes[idx[ref], 6]  # exactly opposite headings, equal weights
-            out_boxes.append(merged)
-            out_classes.append(cls)
-            out_scores.append(scores[idx[ref]])
-            out_gt.append(gt_index[idx[ref]])
-
-    if not out_scores:
+    if n == 0:
         return np.zeros((0, 7)), np.zeros(0, dtype=np.int16), np.zeros(0), np.zeros(0, dtype=np.int32)
-    order = np.argsort(-np.asarray(out_scores), kind="stable")
+
+    # Rank by class, then decreasing score (stable: equal scores keep the input order).
+    order = np.lexsort((np.arange(n), -scores, class_ids))
+    ranked_xy = boxes[order, :2]
+    ranked_cls = class_ids[order]
+    # Same-class pairs closer than the radius (strictly), as (earlier, later) ranks.
+    spread = np.abs(ranked_xy).max() + 4 * radius_m + 1.0
+    keyed = ranked_xy + (ranked_cls[:, None].astype(np.float64) * 3.0 * spread) * np.array([1.0, 0.0])
+    pairs = cKDTree(keyed).query_pairs(r=radius_m, p=2.0, output_type="ndarray")
+    if len(pairs):
+        pairs = np.sort(pairs, axis=1)
+        d = np.linalg.norm(ranked_xy[pairs[:, 0]] - ranked_xy[pairs[:, 1]], axis=1)
+        pairs = pairs[(d < radius_m) & (ranked_cls[pairs[:, 0]] == ranked_cls[pairs[:, 1]])]
+    earlier, later = (pairs[:, 0], pairs[:, 1]) if len(pairs) else (np.zeros(0, int), np.zeros(0, int))
+
+    # The greedy pass in rounds: a box is a reference when no earlier box within the radius is one
+    # (such a reference would have merged it); it is merged away when one is. Every round settles
+    # at least the earliest unsettled box, usually all but a few.
+    REF, MERGED, OPEN = 1, 0, -1
+    state = np.full(n, OPEN)
+    while (state == OPEN).any():
+        blocked = np.zeros(n, dtype=bool)
+        np.logical_or.at(blocked, later, state[earlier] == OPEN)
+        merged_by_ref = np.zeros(n, dtype=bool)
+        np.logical_or.at(merged_by_ref, later, state[earlier] == REF)
+        open_now = state == OPEN
+        state[open_now & merged_by_ref] = MERGED
+        state[open_now & ~merged_by_ref & ~blocked] = REF
+
+    # A merged box belongs to the earliest reference within the radius: the first to sweep it up.
+    owner = np.where(state == REF, np.arange(n), n)
+    ref_pair = state[earlier] == REF
+    np.minimum.at(owner, later[ref_pair], earlier[ref_pair])
+
+    w = np.maximum(scores[order], 1e-9)
+    total = np.bincount(owner, weights=w, minlength=n)
+    merged = np.stack([np.bincount(owner, weights=w * boxes[order, k], minlength=n) for k in range(6)], axis=1)
+    sin = np.bincount(owner, weights=w * np.sin(boxes[order, 6]), minlength=n)
+    cos = np.bincount(owner, weights=w * np.cos(boxes[order, 6]), minlength=n)
+    refs = np.flatnonzero(state == REF)
+    out = np.empty((len(refs), 7))
+    out[:, :6] = merged[refs] / total[refs, None]
+    out[:, 6] = np.arctan2(sin[refs] / total[refs], cos[refs] / total[refs])
+    # Exactly opposite headings of equal weight have no mean: keep the reference's.
+    degenerate = (np.abs(sin[refs]) < 1e-12 * total[refs]) & (np.abs(cos[refs]) < 1e-12 * total[refs])
+    out[degenerate, 6] = boxes[order[refs[degenerate]], 6]
+
+    ref_rows = order[refs]
+    final = np.lexsort((np.arange(len(refs)), -scores[ref_rows]))
     return (
-        np.asarray(out_boxes)[order],
-        np.asarray(out_classes, dtype=np.int16)[order],
-        np.asarray(out_scores, dtype=np.float64)[order],
-        np.asarray(out_gt, dtype=np.int32)[order],
+        out[final],
+        class_ids[ref_rows][final].astype(np.int16),
+        scores[ref_rows][final].astype(np.float64),
+        gt_index[ref_rows][final].astype(np.int32),
     )

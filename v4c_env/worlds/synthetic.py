@@ -709,12 +709,13 @@ def lidar_visibility(
     # |bearing difference| < half angle  <=>  cos(difference) > cos(half angle), as half angles < pi/2.
     ray_dir = np.stack([np.cos(ray_bearing), np.sin(ray_bearing)], axis=-1)  # (N, 5, 2)
     obj_dir = np.stack([np.cos(bearing), np.sin(bearing)], axis=-1)  # (N, 2)
-    covers = ray_dir @ obj_dir.T > np.cos(half_angle)[None, None, :]  # (N, 5, N)
+    # The (N, 5, N) arrays in float32: a visibility fraction needs no more, and it halves the cost.
+    covers = (ray_dir.astype(np.float32) @ obj_dir.T.astype(np.float32)) > np.cos(half_angle).astype(np.float32)
     nearer = r[None, :] < r[:, None] - 0.5  # (N target, N occluder)
     # Height of occluder j's shadow at target i's range.
     shadow = sensor_height_m + (height[None, :] - sensor_height_m) * (r[:, None] / r[None, :])
-    shadow = np.where(nearer, np.maximum(shadow, 0.0), 0.0)
-    top = np.max(np.where(covers, shadow[:, None, :], 0.0), axis=2)  # (N, 5)
+    shadow = np.where(nearer, np.maximum(shadow, 0.0), 0.0).astype(np.float32)
+    top = (covers * shadow[:, None, :]).max(axis=2).astype(np.float64)  # (N, 5)
     seen = np.clip((height[:, None] - top) / height[:, None], 0.0, 1.0)
 
     if len(buildings):
