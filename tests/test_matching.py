@@ -100,6 +100,8 @@ def test_one_to_one_is_an_optimal_matching(track_points, gt_points):
 def test_past_distance_is_the_mean_over_shared_steps(p, g, h, seed):
     rng = np.random.default_rng(seed)
     track_xy, gt_xy = rng.normal(0, 2, (p, h, 2)), rng.normal(0, 2, (g, h, 2))
+    if h > 1:  # far-apart pairs now, near in the past: the pruning must not lose them
+        track_xy[:, -1] += rng.normal(0, 5, (p, 2))
     track_mask, gt_mask = rng.random((p, h)) < 0.7, rng.random((g, h)) < 0.7
     d = distances(track_xy, track_mask, gt_xy, gt_mask, "past")
     for i in range(p):
@@ -110,6 +112,10 @@ def test_past_distance_is_the_mean_over_shared_steps(p, g, h, seed):
                 assert d[i, j] == pytest.approx(expected, rel=1e-12)
             else:
                 assert np.isinf(d[i, j])
+    pruned = distances(track_xy, track_mask, gt_xy, gt_mask, "past", max_m=1.0)
+    near = d < 1.0
+    np.testing.assert_array_equal(pruned[near], d[near])
+    assert (pruned[~near] >= 1.0).all()
     for strategy in ("one_to_one_past", "many_to_one_past"):
         m = match(track_xy, track_mask, gt_xy, gt_mask, strategy)
         assert (m.distance[m.matched] < 2.0).all()

@@ -476,7 +476,8 @@ class V4CForecastEnv(gym.Env):
         ego_xy, ego_yaw = self._ego_pose(sweep)
         targets = {}
         by_distance = {
-            over: distances(self._slot_past_xy, self._slot_past_valid, gt_xy[candidates], gt_valid[candidates], over)
+            over: distances(self._slot_past_xy, self._slot_past_valid, gt_xy[candidates], gt_valid[candidates], over,
+                            max_m=c.matching_threshold_m)  # fmt: skip
             for over in ("t0", "past")
         }
         for strategy in STRATEGIES:

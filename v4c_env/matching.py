@@ -51,6 +51,7 @@ def distances(
     gt_xy: np.ndarray,
     gt_mask: np.ndarray,
     over: str,
+    max_m: float = np.inf,
 ) -> np.ndarray:
     """(P, G) distances between tracks and ground truth, inf where they cannot be compared.
 
@@ -60,6 +61,8 @@ def distances(
         gt_xy: (G, H, 2), the same sweeps.
         gt_mask: (G, H) bool.
         over: "t0" (the last step only) or "past" (mean over the steps both exist at).
+        max_m: distances of at least max_m may be reported as inf (it spares the mean over the past
+            of pairs that are provably that far apart).
     """
     p, g = len(track_xy), len(gt_xy)
     for name, value, n in (("track_xy", track_xy, p), ("gt_xy", gt_xy, g)):
@@ -77,13 +80,19 @@ def distances(
         return np.where(ok, d, np.inf)
     if over != "past":
         raise ValueError(f"distance must be 't0' or 'past', got {over!r}")
-    both = track_mask[:, None, :] & gt_mask[None, :, :]  # (P, G, H)
-    diff = track_xy[:, None] - gt_xy[None, :]
-    d = np.sqrt(np.einsum("pghk,pghk->pgh", diff, diff))
+    out = np.full((p, g), np.inf)
+    # A pair both present now, d_now apart, has a mean of at least d_now / H over its shared steps.
+    now = np.linalg.norm(track_xy[:, None, -1] - gt_xy[None, :, -1], axis=-1)
+    both_now = track_mask[:, None, -1] & gt_mask[None, :, -1]
+    rows, cols = np.nonzero(~(both_now & (now >= max_m * h)))
+    both = track_mask[rows] & gt_mask[cols]  # (K, H)
+    diff = track_xy[rows] - gt_xy[cols]
+    d = np.sqrt(np.einsum("khc,khc->kh", diff, diff))
     count = both.sum(axis=-1)
     total = np.where(both, d, 0.0).sum(axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(count > 0, total / count, np.inf)
+        out[rows, cols] = np.where(count > 0, total / count, np.inf)
+    return out
 
 
 def match(
