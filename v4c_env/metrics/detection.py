@@ -28,9 +28,9 @@ from typing import Sequence
 
 import numpy as np
 
-from v4c_env.perception.detections import Detections
+from v4c_env.perception.detections import Detections, check_sweep_boxes
 from v4c_env.scene import Scene, rotation_z
-from v4c_env.taxonomy import CATEGORIES, NUM_CLASSES
+from v4c_env.taxonomy import CATEGORIES
 
 CUBOID_COLUMNS = (
     "tx_m", "ty_m", "tz_m", "length_m", "width_m", "height_m", "qw", "qx", "qy", "qz",
@@ -64,15 +64,6 @@ def city_to_ego_cuboids(boxes: np.ndarray, ego_translation: np.ndarray, ego_rota
     return np.concatenate([xyz, boxes[:, 3:6], quat], axis=1)
 
 
-def _check_sweep(where: str, boxes: np.ndarray, class_ids: np.ndarray) -> None:
-    if not np.isfinite(boxes).all():
-        raise ValueError(f"{where}: boxes contain NaN or infinity")
-    if (boxes[:, 3:6] <= 0).any():
-        raise ValueError(f"{where}: boxes have a non-positive size")
-    if len(class_ids) and (class_ids.min() < 0 or class_ids.max() >= NUM_CLASSES):
-        raise ValueError(f"{where}: class_ids outside 0..{NUM_CLASSES - 1}")
-
-
 def ground_truth_table(scene: Scene, sweeps: Sequence[int] | None = None):
     """The official ground-truth table of `scene` (every annotated box; the evaluator itself drops
     those without points or out of range). Returns a pandas DataFrame."""
@@ -84,7 +75,7 @@ def ground_truth_table(scene: Scene, sweeps: Sequence[int] | None = None):
     for t in sweeps:
         idx = np.flatnonzero(scene.valid[t])
         boxes = scene.boxes[t, idx]
-        _check_sweep(f"scene {scene.scene_id}: ground truth at sweep {t}", boxes, scene.class_ids[idx])
+        check_sweep_boxes(f"scene {scene.scene_id}: ground truth at sweep {t}", boxes, scene.class_ids[idx])
         frame = pd.DataFrame(
             city_to_ego_cuboids(boxes, scene.ego_translation[t], scene.ego_rotation[t]),
             columns=list(CUBOID_COLUMNS),
@@ -116,7 +107,7 @@ def detection_table(scene: Scene, detections: Sequence[Detections], sweeps: Sequ
                 f"scene {scene.scene_id}: detections at sweep {t} have timestamp {det.timestamp_ns}, "
                 f"the sweep {int(scene.timestamps_ns[t])}"
             )
-        _check_sweep(f"scene {scene.scene_id}: detections at sweep {t}", det.boxes, det.class_ids)
+        check_sweep_boxes(f"scene {scene.scene_id}: detections at sweep {t}", det.boxes, det.class_ids)
         frame = pd.DataFrame(
             city_to_ego_cuboids(det.boxes, scene.ego_translation[t], scene.ego_rotation[t]),
             columns=list(CUBOID_COLUMNS),

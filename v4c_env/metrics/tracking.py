@@ -33,8 +33,9 @@ from typing import Any, Protocol, Sequence
 
 import numpy as np
 
+from v4c_env.perception.detections import check_sweep_boxes
 from v4c_env.scene import Scene
-from v4c_env.taxonomy import CATEGORIES, NUM_CLASSES
+from v4c_env.taxonomy import CATEGORIES
 
 
 class TrackFrame(Protocol):
@@ -92,7 +93,7 @@ def ground_truth_frames(scene: Scene, sweeps: Sequence[int] | None = None) -> li
     for t in range(scene.num_sweeps) if sweeps is None else sweeps:
         idx = np.flatnonzero(scene.valid[t] & (scene.visibility[t] > 0))
         boxes = scene.boxes[t, idx]
-        _check(f"scene {scene.scene_id}: ground truth at sweep {t}", boxes, scene.class_ids[idx], None)
+        check_sweep_boxes(f"scene {scene.scene_id}: ground truth at sweep {t}", boxes, scene.class_ids[idx])
         out.append(
             _frame(scene, t, boxes, scene.track_ids[idx].astype(str), scene.class_ids[idx],
                    np.ones(len(idx)), scene.velocities[t, idx])  # fmt: skip
@@ -123,22 +124,11 @@ def track_frames(
                 f"{where}: boxes {boxes.shape}, track_ids {ids.shape}, class_ids {classes.shape}, "
                 f"scores {scores.shape} do not describe the same (K, 7) / (K,) tracks"
             )
-        _check(where, boxes, classes, scores)
+        check_sweep_boxes(where, boxes, classes, scores)
         if len(np.unique(ids)) != k:
             raise ValueError(f"{where}: track_ids are not unique within the sweep")
         out.append(_frame(scene, t, boxes, ids.astype(str), classes, scores))
     return out
-
-
-def _check(where: str, boxes: np.ndarray, class_ids: np.ndarray, scores) -> None:
-    if not np.isfinite(boxes).all():
-        raise ValueError(f"{where}: boxes contain NaN or infinity")
-    if (boxes[:, 3:6] <= 0).any():
-        raise ValueError(f"{where}: boxes have a non-positive size")
-    if len(class_ids) and (class_ids.min() < 0 or class_ids.max() >= NUM_CLASSES):
-        raise ValueError(f"{where}: class_ids outside 0..{NUM_CLASSES - 1}")
-    if scores is not None and not np.isfinite(scores).all():
-        raise ValueError(f"{where}: scores contain NaN or infinity")
 
 
 def evaluate_tracking(

@@ -57,3 +57,16 @@ class Detections:
             np.zeros(0),
             np.zeros(0, dtype=np.int32),
         )
+
+
+def check_sweep_boxes(where: str, boxes: np.ndarray, class_ids: np.ndarray, scores: np.ndarray | None = None) -> None:
+    """A ValueError starting with `where` for non-finite boxes or scores, non-positive sizes or
+    unknown class ids of one sweep's (n, 7) boxes."""
+    if not np.isfinite(boxes).all():
+        raise ValueError(f"{where}: boxes contain NaN or infinity")
+    if (boxes[:, 3:6] <= 0).any():
+        raise ValueError(f"{where}: boxes have a non-positive size")
+    if len(class_ids) and (class_ids.min() < 0 or class_ids.max() >= NUM_CLASSES):
+        raise ValueError(f"{where}: class_ids outside 0..{NUM_CLASSES - 1}")
+    if scores is not None and not np.isfinite(scores).all():
+        raise ValueError(f"{where}: scores contain NaN or infinity")

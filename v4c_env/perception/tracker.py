@@ -639,7 +639,6 @@ class _BatchedBackend:
 
     def __init__(self, config: TrackerConfig):
         self.config = config
-        h = config.history
         self.n = 0
         self._allocate(64)
         self.next_id = 0
