@@ -268,8 +268,9 @@ class V4CForecastEnv(gym.Env):
             raise ValueError(f"options['scene_index'] must be an integer in 0..{len(self._source) - 1}, got {index!r}")
         scene = self._source[int(index)]
         perception_rng = np.random.default_rng(self.np_random.integers(2**63))
-        self._scene = scene
+        self._scene = None  # a scene whose perception fails leaves no half-built episode behind
         self._detections = detect_scene(scene, self._perception, perception_rng)
+        self._scene = scene
         self._frames = forecast_frames(scene)
         has_future = self._frames.num_future.any(axis=1)
         self._last_frame = int(np.flatnonzero(has_future)[-1]) if has_future.any() else 0
