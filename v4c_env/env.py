@@ -275,6 +275,10 @@ class V4CForecastEnv(gym.Env):
         has_future = self._frames.num_future.any(axis=1)
         self._last_frame = int(np.flatnonzero(has_future)[-1]) if has_future.any() else 0
         self._episode_gt = GroundTruthAgents.from_forecast_frames(self._frames, scene.class_ids)
+        self._frame_gt = [
+            GroundTruthAgents.from_forecast_frames(self._frames, scene.class_ids, [f])
+            for f in range(self._last_frame + 1)
+        ]
         self._episode_predictions: list[PredictionArrays] = []
         if self.config.include_map and self._map_of is not scene.map:
             self._map, self._map_of = self._scene_map(scene), scene.map
@@ -293,7 +297,7 @@ class V4CForecastEnv(gym.Env):
         trajectories, scores = self._check_action(action)
         predictions = self._predictions(trajectories, scores)
         self._episode_predictions.append(predictions)
-        frame_gt = GroundTruthAgents.from_forecast_frames(self._frames, self._scene.class_ids, [self._frame])
+        frame_gt = self._frame_gt[self._frame]
         frame_pred = dataclasses.replace(predictions, frame=np.zeros(len(predictions), dtype=np.int64))
         frame_summary = self._evaluate(frame_pred, frame_gt).summary
         reward = self._reward(frame_summary)
@@ -475,6 +479,8 @@ class V4CForecastEnv(gym.Env):
 
         future, future_mask, f10, f10_mask = self._gt_futures(candidates)
         ego_xy, ego_yaw = self._ego_pose(sweep)
+        future = _to_ego(future, ego_xy, ego_yaw) * future_mask[..., None]
+        f10 = _to_ego(f10, ego_xy, ego_yaw) * f10_mask[..., None]
         targets = {}
         by_distance = {
             over: distances(self._slot_past_xy, self._slot_past_valid, gt_xy[candidates], gt_valid[candidates], over,
@@ -490,9 +496,9 @@ class V4CForecastEnv(gym.Env):
             t["matched"][rows] = True
             t["gt_class"][rows] = scene.class_ids[candidates[g]]
             t["distance"][rows] = m.distance[rows]
-            t["future"][rows] = _to_ego(future[g], ego_xy, ego_yaw) * future_mask[g][..., None]
+            t["future"][rows] = future[g]
             t["future_mask"][rows] = future_mask[g]
-            t["future_10hz"][rows] = _to_ego(f10[g], ego_xy, ego_yaw) * f10_mask[g][..., None]
+            t["future_10hz"][rows] = f10[g]
             t["future_10hz_mask"][rows] = f10_mask[g]
             targets[strategy] = t
         info["targets"] = targets
