@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -282,6 +283,7 @@ class V4CForecastEnv(gym.Env):
         self._episode_predictions: list[PredictionArrays] = []
         if self.config.include_map and self._map_of is not scene.map:
             self._map, self._map_of = self._scene_map(scene), scene.map
+            self._map_centre, self._map_radius = self._map_bounds(self._map[0])
         self._gt_xy = np.where(scene.valid[..., None], scene.boxes[..., :2], 0.0)
         self._tracker.reset()
         self._sweep = -1
@@ -299,22 +301,22 @@ class V4CForecastEnv(gym.Env):
         self._episode_predictions.append(predictions)
         frame_gt = self._frame_gt[self._frame]
         frame_pred = dataclasses.replace(predictions, frame=np.zeros(len(predictions), dtype=np.int64))
-        frame_summary = self._evaluate(frame_pred, frame_gt).summary
-        reward = self._reward(frame_summary)
+        frame_metrics = _headline(self._evaluate(frame_pred, frame_gt))
+        reward = 0.0 if not np.isfinite(frame_metrics["mAP_F"]) else frame_metrics["mAP_F"]
 
         self._frame += 1
         terminated = self._frame > self._last_frame
         self._advance_to(self._frame * FRAME_STRIDE)
         obs = self._observe()
         info = self._info()
-        info["frame_metrics"] = _headline(frame_summary)
+        info["frame_metrics"] = frame_metrics
         if terminated:
             info["episode_metrics"] = self.episode_metrics()
         return obs, float(reward), terminated, False, info
 
     def episode_metrics(self) -> dict:
         """mAP_f, non-linear mAP_f, ADE and FDE of the episode's forecasts so far."""
-        return _headline(self._evaluate(self.episode_predictions(), self._episode_gt).summary)
+        return _headline(self._evaluate(self.episode_predictions(), self._episode_gt))
 
     def episode_predictions(self) -> PredictionArrays:
         """The episode's forecasts so far, city frame, as the forecasting metric takes them."""
@@ -437,6 +439,12 @@ class V4CForecastEnv(gym.Env):
         p = np.array(points).reshape(-1, self.config.map_points, 2)
         return p, np.ones(p.shape[:2], bool), np.array(types, np.int64)
 
+    @staticmethod
+    def _map_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centre (M, 2) and radius (M,) of each polyline, to skip far ones cheaply."""
+        centre = points.mean(axis=1)
+        return centre, np.linalg.norm(points - centre[:, None], axis=-1).max(axis=1, initial=0.0)
+
     def _map_near(self, ego_xy, ego_yaw) -> dict:
         c = self.config
         points, mask, types = self._map
@@ -444,9 +452,10 @@ class V4CForecastEnv(gym.Env):
         out_mask = np.zeros((c.max_map_polylines, c.map_points), np.int8)
         out_type = np.zeros(c.max_map_polylines, np.int64)
         if len(points):
-            dist = np.linalg.norm(points - ego_xy, axis=-1).min(axis=1)
-            near = np.flatnonzero(dist < c.map_radius_m)
-            near = near[np.argsort(dist[near], kind="stable")][: c.max_map_polylines]
+            maybe = np.flatnonzero(np.linalg.norm(self._map_centre - ego_xy, axis=1) - self._map_radius < c.map_radius_m)
+            dist = np.linalg.norm(points[maybe] - ego_xy, axis=-1).min(axis=1)
+            keep = dist < c.map_radius_m
+            near = maybe[keep][np.argsort(dist[keep], kind="stable")][: c.max_map_polylines]
             k = len(near)
             out_points[:k] = _to_ego(points[near], ego_xy, ego_yaw)
             out_mask[:k] = mask[near]
@@ -588,10 +597,6 @@ class V4CForecastEnv(gym.Env):
         c = self.config
         return evaluate_arrays(predictions, gt, top_k=c.top_k, max_range_m=c.max_range_m, compat=c.compat)
 
-    def _reward(self, summary: dict) -> float:
-        value = summary["mean_mAP_F"]
-        return 0.0 if not np.isfinite(value) else value
-
     # ------------------------------------------------------------------ rendering
 
     def render(self):
@@ -602,14 +607,16 @@ class V4CForecastEnv(gym.Env):
         return render_frame(self)
 
 
-def _headline(summary: dict) -> dict:
-    nonlinear = summary["per_profile"][PROFILES[2]]["mAP_F"]
-    return {
-        "mAP_F": summary["mean_mAP_F"],
-        "non_linear_mAP_F": nonlinear,
-        "ADE": summary["mean_ADE"],
-        "FDE": summary["mean_FDE"],
-    }
+def _headline(result) -> dict:
+    """mAP_F, non-linear mAP_F, ADE, FDE: the nanmeans over cells of ForecastingResult.summary."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # no ground truth: NaN, as the summary
+        return {
+            "mAP_F": float(np.nanmean(result.map_f)),
+            "non_linear_mAP_F": float(np.nanmean(result.map_f[PROFILES.index("non-linear")])),
+            "ADE": float(np.nanmean(result.ade)),
+            "FDE": float(np.nanmean(result.fde)),
+        }
 
 
 def _empty_targets(max_tracks: int) -> dict:

@@ -81,10 +81,13 @@ def distances(
     if over != "past":
         raise ValueError(f"distance must be 't0' or 'past', got {over!r}")
     out = np.full((p, g), np.inf)
-    # A pair both present now, d_now apart, has a mean of at least d_now / H over its shared steps.
+    # A pair both present now, d_now apart over n shared steps, has a mean of at least d_now / n.
     now = np.linalg.norm(track_xy[:, None, -1] - gt_xy[None, :, -1], axis=-1)
     both_now = track_mask[:, None, -1] & gt_mask[None, :, -1]
-    rows, cols = np.nonzero(~(both_now & (now >= max_m * h)))
+    shared = track_mask.astype(np.float32) @ gt_mask.T.astype(np.float32)
+    with np.errstate(invalid="ignore"):  # inf * 0 shared steps: no bound, the pair is computed
+        far = both_now & (now >= max_m * shared)
+    rows, cols = np.nonzero(~far & (shared > 0))
     both = track_mask[rows] & gt_mask[cols]  # (K, H)
     diff = track_xy[rows] - gt_xy[cols]
     d = np.sqrt(np.einsum("khc,khc->kh", diff, diff))
