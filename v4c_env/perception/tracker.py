@@ -620,11 +620,22 @@ class _FilterpyBackend:
 # Columns of the packed per-track arrays. Births and deaths then cost one concatenation or one
 # compression per array instead of one per field, which matters at ~1,000 sweeps a second.
 _META_ID, _META_CLS, _META_TSU, _META_HITS, _META_LAST = range(5)
+# The covariance is kept as its structurally non-zero entries only: P0, Q, R are diagonal and F only
+# couples each position with its velocity, so P stays zero outside the diagonal and the (position,
+# velocity) 2 x 2 blocks. Columns: diagonal of the 7 observed entries, P[pos, vel], P[vel, pos],
+# P[vel, vel] (3 each). `state()` rebuilds the dense (n, 10, 10).
 _T_X = slice(0, DIM_X)
-_T_P = slice(DIM_X, DIM_X + DIM_X * DIM_X)
-_T_SCORE = DIM_X + DIM_X * DIM_X
+_T_PD = slice(DIM_X, DIM_X + 7)
+_T_PXV = slice(DIM_X + 7, DIM_X + 10)
+_T_PVX = slice(DIM_X + 10, DIM_X + 13)
+_T_PVV = slice(DIM_X + 13, DIM_X + 16)
+_T_FILTER = DIM_X + 16  # x and P: the columns an update rewrites
+_T_SCORE = _T_FILTER
 _T_BOX = slice(_T_SCORE + 1, _T_SCORE + 8)
 _T_WIDTH = _T_SCORE + 8
+_P0_PACKED = np.concatenate([np.diag(P0)[:7], P0[:3, 7:].diagonal(), P0[7:, :3].diagonal(), np.diag(P0)[7:]])
+_POS = np.arange(3)
+_VEL = np.arange(7, 10)
 _VALID, _INTERP = 1, 2  # bits of the history flags
 
 
@@ -659,8 +670,8 @@ class _BatchedBackend:
                 new[: self.n] = buf[: self.n]
         self._bind()
 
-    _VIEWS = ("meta", "table", "past", "flags", "ids", "cls", "tsu", "hits", "last_sweep", "x", "P",
-              "score_sum", "last_box")
+    _VIEWS = ("meta", "table", "past", "flags", "ids", "cls", "tsu", "hits", "last_sweep", "x", "Pd",
+              "Pxv", "Pvx", "Pvv", "score_sum", "last_box")
 
     def __getstate__(self) -> dict:
         # Views would be pickled (and deep-copied) as independent arrays; rebuild them instead.
@@ -680,44 +691,65 @@ class _BatchedBackend:
         self.hits = meta[:, _META_HITS]
         self.last_sweep = meta[:, _META_LAST]
         self.x = table[:, _T_X]
-        self.P = table[:, _T_P].reshape(-1, DIM_X, DIM_X)
+        self.Pd = table[:, _T_PD]
+        self.Pxv = table[:, _T_PXV]
+        self.Pvx = table[:, _T_PVX]
+        self.Pvv = table[:, _T_PVV]
         self.score_sum = table[:, _T_SCORE]
         self.last_box = table[:, _T_BOX]
 
     def _predict(self) -> None:
-        # F x and F P F^T written out: F only adds velocity rows/columns onto position ones, and
-        # adding exact zeros, as the dense products do, changes nothing, so this is bit-identical
-        # to filterpy's dot products.
-        x, P = self.x, self.P
+        # F x and F P F^T written out on the non-zero entries: F only adds velocity rows/columns onto
+        # position ones (rows first, then columns, as F P then (F P) F^T), and the dense products only
+        # add exact zeros besides, so this equals filterpy's dot products.
+        x, Pd, Pxv, Pvx, Pvv = self.x, self.Pd, self.Pxv, self.Pvx, self.Pvv
         x[:, :3] += x[:, 7:]
-        P[:, :3, :] += P[:, 7:, :]
-        P[:, :, :3] += P[:, :, 7:]
-        P[:, _DIAG, _DIAG] += _Q_DIAG
+        pos = Pd[:, :3]
+        pos += Pvx  # rows: P[pos, :] += P[vel, :]
+        Pxv += Pvv
+        pos += Pxv  # columns: P[:, pos] += P[:, vel]
+        Pvx += Pvv
+        Pd += 1.0  # Q
+        Pvv += 0.01
         # theta has no velocity in F, so the prediction leaves it as wrapped by the last update:
         # AB3DMOT's wrap after predict is the identity here.
         self.tsu += 1
 
     def _update(self, rows: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Kalman update of tracks `rows` (k,) with observations z (k, 7) in state order (filterpy's
-        equations); returns the updated states (k, 10)."""
-        x = self.x[rows]
-        P = self.P[rows]
+        equations on the non-zero entries of P); returns the updated filter columns (k, 26).
+
+        With H = [I7 | 0] and a diagonal S, the gain K has one entry per observed row (K_d) and one per
+        velocity row (K_v); every entry of I - K H, (I - K H) P, their product with (I - K H)^T and
+        K K^T is a sum of at most two non-zero products, so the order of the dense products does not
+        matter.
+        """
+        f = self.table[rows, :_T_FILTER]
+        x = f[:, _T_X]
+        Pd, Pxv, Pvx, Pvv = f[:, _T_PD], f[:, _T_PXV], f[:, _T_PVX], f[:, _T_PVV]
         pred, obs = orientation_correction(x[:, 3], z[:, 3])
         x[:, 3] = pred
         z[:, 3] = obs
         y = z - x[:, :DIM_Z]
-        pht = P[:, :, :DIM_Z]  # P H^T, (k, 10, 7)
-        S = P[:, :DIM_Z, :DIM_Z] + R  # H P H^T + R, (k, 7, 7)
-        K = kalman_gain(pht, S)
-        x += (K @ y[:, :, None])[:, :, 0]
-        i_kh = np.zeros((rows.size, DIM_X, DIM_X))
-        i_kh[:, :, :DIM_Z] = -K
-        i_kh[:, _DIAG, _DIAG] += 1.0  # I - K H, H = [I7 | 0]
-        # Joseph form with R = I, as filterpy computes it.
-        P = i_kh @ P @ np.swapaxes(i_kh, 1, 2) + K @ np.swapaxes(K, 1, 2)
+        S = Pd + 1.0  # H P H^T + R, diagonal
+        Kd = Pd / S
+        Kv = Pvx / S[:, :3]
+        x[:, :DIM_Z] += Kd * y
+        x[:, DIM_Z:] += Kv * y[:, :3]
+        A = 1.0 - Kd  # diagonal of I - K H on the observed rows; -Kv below it
+        nKv = -Kv
+        Mxx = A * Pd  # (I - K H) P
+        Mxv = A[:, :3] * Pxv
+        Mvx = nKv * Pd[:, :3] + Pvx
+        Mvv = nKv * Pxv + Pvv
+        # Joseph form with R = I, as filterpy computes it: (I - K H) P (I - K H)^T + K K^T.
+        Kx = Kd[:, :3]
+        Pvv[:] = (Mvx * nKv + Mvv) + Kv * Kv
+        Pvx[:] = Mvx * A[:, :3] + Kv * Kx
+        Pxv[:] = (Mxx[:, :3] * nKv + Mxv) + Kx * Kv
+        Pd[:] = Mxx * A + Kd * Kd
         x[:, 3] = wrap_angle(x[:, 3])
-        self.x[rows] = x
-        self.P[rows] = P
+        self.table[rows, :_T_FILTER] = f
         return x
 
     def step(self, boxes, class_ids, scores, sweep, timestamp):
@@ -726,6 +758,7 @@ class _BatchedBackend:
         if self.ids.size:
             self._predict()
             self.flags[:, col] = 0
+            self.past[:, col] = 0.0  # so that `past` is 0 wherever `flags` is not valid
 
         m = boxes.shape[0]
         matched_det = matched_trk = np.zeros(0, dtype=np.int64)
@@ -835,7 +868,7 @@ class _BatchedBackend:
         meta[:, _META_LAST] = sweep
         table[:, :DIM_Z] = state
         table[:, DIM_Z:DIM_X] = 0.0
-        table[:, _T_P] = P0.reshape(-1)
+        table[:, DIM_X:_T_FILTER] = _P0_PACKED
         table[:, _T_SCORE] = scores[dets]
         table[:, _T_BOX] = state[:, STATE_TO_BOX]
         past[:] = 0.0
@@ -847,11 +880,11 @@ class _BatchedBackend:
         self._bind()
 
     def history(self, track_ids, horizon, sweep, timestamps):
-        rows = np.searchsorted(self.ids, track_ids)
+        rows = np.searchsorted(self.ids, track_ids)[:, None]
         cols = (sweep - horizon + 1 + np.arange(horizon)) % self.config.history
-        flags = self.flags[rows][:, cols]
+        flags = self.flags[rows, cols]
         valid = (flags & _VALID) != 0
-        boxes = np.where(valid[..., None], self.past[rows][:, cols], 0.0)
+        boxes = self.past[rows, cols]  # 0 where not valid
         return TrackHistory(
             track_ids.copy(), self.cls[rows].astype(np.int16), boxes, valid, (flags & _INTERP) != 0, timestamps
         )
@@ -859,9 +892,18 @@ class _BatchedBackend:
     def live_ids(self) -> np.ndarray:
         return self.ids.copy()
 
+    def dense_P(self) -> np.ndarray:
+        """(n, 10, 10) covariances from the packed entries."""
+        P = np.zeros((self.n, DIM_X, DIM_X))
+        P[:, _DIAG[:7], _DIAG[:7]] = self.Pd
+        P[:, _POS, _VEL] = self.Pxv
+        P[:, _VEL, _POS] = self.Pvx
+        P[:, _VEL, _VEL] = self.Pvv
+        return P
+
     def state(self) -> TrackerState:
         return TrackerState(
-            self.ids.copy(), self.cls.astype(np.int16), self.x.copy(), self.P.copy(), self.tsu.copy(),
+            self.ids.copy(), self.cls.astype(np.int16), self.x.copy(), self.dense_P(), self.tsu.copy(),
             self.hits.copy(), self.score_sum.copy(),
         )
 
@@ -963,12 +1005,13 @@ class Tracker:
         if not 1 <= horizon <= self.config.history:
             raise ValueError(f"horizon must be in 1..{self.config.history}, got {horizon}")
         if track_ids is None:
-            track_ids = self._last_output.track_ids
-        track_ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
-        live = self._impl.live_ids()
-        unknown = ~np.isin(track_ids, live)
-        if unknown.any():
-            raise ValueError(f"history: track_ids {track_ids[unknown][:5].tolist()} are not live tracks")
+            track_ids = self._last_output.track_ids  # output by the last step, hence live
+        else:
+            track_ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
+            live = self._impl.live_ids()
+            unknown = ~np.isin(track_ids, live)
+            if unknown.any():
+                raise ValueError(f"history: track_ids {track_ids[unknown][:5].tolist()} are not live tracks")
         sweeps = self._sweep - horizon + 1 + np.arange(horizon)
         timestamps = np.where(sweeps >= 0, self._timestamps[sweeps % self._timestamps.shape[0]], 0)
         return self._impl.history(track_ids, horizon, self._sweep, timestamps)
