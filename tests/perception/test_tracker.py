@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from v4c_env.perception import tracker as tracker_module
 from v4c_env.perception.detections import Detections
 from v4c_env.perception.interpolation import fill_gap, interpolate_boxes
 from v4c_env.perception.tracker import (
@@ -591,6 +593,20 @@ def test_greedy_match_equals_sequential_greedy(pairs):
     iou = np.array([p[2] for p in pairs], dtype=np.float64)
     d, t = greedy_match(iou, det, trk, 0.1)
     assert sorted(zip(d.tolist(), t.tolist())) == _sequential_greedy(iou, det, trk, 0.1)
+    with _numpy_rounds():
+        d, t = greedy_match(iou, det, trk, 0.1)
+    assert sorted(zip(d.tolist(), t.tolist())) == _sequential_greedy(iou, det, trk, 0.1)
+
+
+@contextlib.contextmanager
+def _numpy_rounds():
+    """greedy_match with its numpy rounds even on few pairs (it loops in Python below _GREEDY_LOOP)."""
+    saved = tracker_module._GREEDY_LOOP
+    tracker_module._GREEDY_LOOP = -1
+    try:
+        yield
+    finally:
+        tracker_module._GREEDY_LOOP = saved
 
 
 def test_greedy_match_long_chain_uses_sequential_finish():
@@ -601,9 +617,11 @@ def test_greedy_match_long_chain_uses_sequential_finish():
     iou = np.linspace(1.0, 0.5, det.size)
     rows = np.lexsort((trk, det))
     det, trk, iou = det[rows], trk[rows], iou[rows]
-    d, t = greedy_match(iou, det, trk, 0.1)
-    assert sorted(zip(d.tolist(), t.tolist())) == _sequential_greedy(iou, det, trk, 0.1)
-    assert sorted(zip(d.tolist(), t.tolist())) == [(k, k) for k in range(n)]
+    for rounds in (False, True):
+        with _numpy_rounds() if rounds else contextlib.nullcontext():
+            d, t = greedy_match(iou, det, trk, 0.1)
+        assert sorted(zip(d.tolist(), t.tolist())) == _sequential_greedy(iou, det, trk, 0.1)
+        assert sorted(zip(d.tolist(), t.tolist())) == [(k, k) for k in range(n)]
 
 
 def test_gap_fill_across_a_heading_flip_keeps_the_box_axis():

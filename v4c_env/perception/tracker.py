@@ -300,6 +300,16 @@ def greedy_match(
     det_index, trk_index = det_index[order], trk_index[order]
     if det_index.size == 0:
         return det_index, trk_index
+    if det_index.size <= _GREEDY_LOOP:
+        # Few pairs (a tracker sweep): the sequential greedy in Python beats the numpy rounds.
+        taken_d, taken_t = set(), set()
+        take = []
+        for i, (d, t) in enumerate(zip(det_index.tolist(), trk_index.tolist())):
+            if d not in taken_d and t not in taken_t:
+                taken_d.add(d)
+                taken_t.add(t)
+                take.append(i)
+        return det_index[take], trk_index[take]
     # Rounds of simultaneous picks: a pair that comes first (in greedy order) among the remaining
     # pairs of its detection and among those of its track is one the sequential greedy takes too;
     # take all of them, drop the pairs they block, repeat. Most sweeps need one or two rounds.
@@ -334,6 +344,7 @@ def greedy_match(
 
 
 _GREEDY_ROUNDS = 8
+_GREEDY_LOOP = 256
 
 
 def _first_occurrence(values: np.ndarray, size: int) -> np.ndarray:
