@@ -73,8 +73,10 @@ _RV = np.array([0.0, -2.0, 0.0, 2.0])
 _NEXT = np.r_[1:24, 0]  # successor of each of the 24 candidate vertices, cyclically
 
 
-def _pair_intersection_kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(P,) BEV intersection areas of aligned pairs of (P, 7) boxes, unchecked.
+def _pair_intersection_points(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(P,) BEV intersection areas of aligned pairs of (P, 7) boxes, unchecked, from the vertices of
+    the intersection polygon (robust for any pair; `_pair_intersection_kernel` uses it only for
+    nearly but not quite aligned footprints, where edge clipping is ill-conditioned).
 
     Both boxes of a pair are processed as one (2, P) stack, and x and y are kept in separate
     arrays: the tracker calls this with ~100 pairs a sweep, where the number of numpy calls, not
@@ -148,6 +150,78 @@ def _pair_intersection_kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     # keeps the IoU of identical boxes at most 1 despite rounding.
     area = np.minimum(area, np.minimum(a[:, 3] * a[:, 4], b[:, 3] * b[:, 4]))
     return np.where(count >= 3, area, 0.0)
+
+
+# Relative yaw (|sin cos| of it) up to which two footprints count as aligned (the overlap is a
+# rectangle), and up to which edge clipping, dividing by the sine, is left to the vertex kernel.
+_ALIGNED = 1e-9
+_SKEW = 1e-6
+
+
+def _pair_intersection_kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(P,) BEV intersection areas of aligned pairs of (P, 7) boxes, unchecked.
+
+    Green's theorem on the boundary of the intersection: it consists of the part of each edge of
+    a inside b and of each edge of b inside a (each a single segment, the boxes being convex), so
+    area = sum over those segments p + t r, t in [t0, t1], of (t1 - t0) cross(p, r) / 2, with the
+    segments clipped in the other box's frame (slab clipping, no branching) and cross products
+    taken about a's centre. Two aligned footprints (relative yaw a multiple of pi/2, where edges
+    can coincide) take the exact rectangle overlap instead; nearly aligned ones the vertex kernel.
+    The tracker calls this with ~100 pairs a sweep, where the number of numpy calls sets the cost.
+    """
+    p = a.shape[0]
+    if p == 0:
+        return np.zeros(0)
+    ab = np.stack([a, b])  # (2, P, 7)
+    ca, cb = np.cos(ab[..., 6])
+    sa, sb = np.sin(ab[..., 6])
+    dx = b[:, 0] - a[:, 0]
+    dy = b[:, 1] - a[:, 1]
+    c = ca * cb + sa * sb  # cos and sin of b's yaw relative to a's
+    s = ca * sb - sa * cb
+    bu = dx * ca + dy * sa  # b's centre in a's frame
+    bv = dy * ca - dx * sa
+    # Axis 0: a's edges in b's frame (rotated by -s); axis 1: b's edges in a's frame.
+    cu = np.stack([-(c * bu + s * bv), bu])[..., None]
+    cv = np.stack([s * bu - c * bv, bv])[..., None]
+    hl = 0.5 * ab[..., 3]
+    hw = 0.5 * ab[..., 4]
+    ss = np.stack([-s, s])
+    chl = (c * hl)[..., None]
+    chw = (c * hw)[..., None]
+    shl = (ss * hl)[..., None]
+    shw = (ss * hw)[..., None]
+    pu = cu + chl * _SX - shw * _SY  # (2, P, 4) corners
+    pv = cv + shl * _SX + chw * _SY
+    ru = chl * _RU - shw * _RV  # (2, P, 4) edge vectors
+    rv = shl * _RU + chw * _RV
+    lu = hl[::-1, :, None]  # the other box's half sizes
+    lv = hw[::-1, :, None]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # aligned pairs, replaced below
+        ta = (-lu - pu) / ru
+        tb = (lu - pu) / ru
+        tc = (-lv - pv) / rv
+        td = (lv - pv) / rv
+    t0 = np.maximum(np.maximum(np.minimum(ta, tb), np.minimum(tc, td)), 0.0)
+    t1 = np.minimum(np.minimum(np.maximum(ta, tb), np.maximum(tc, td)), 1.0)
+    length = np.maximum(t1 - t0, 0.0)
+    # a's edges about a's centre: cross(p, r) = 2 hl hw each.
+    area = (hl[0] * hw[0]) * length[0].sum(axis=1) + 0.5 * (length[1] * (pu[1] * rv[1] - pv[1] * ru[1])).sum(axis=1)
+    skew = np.abs(c * s)
+    straight = np.abs(c) >= np.abs(s)
+    eu = np.where(straight, hl[1], hw[1])  # b's half extents along a's axes when aligned
+    ev = np.where(straight, hw[1], hl[1])
+    ou = np.minimum(hl[0], bu + eu) - np.maximum(-hl[0], bu - eu)
+    ov = np.minimum(hw[0], bv + ev) - np.maximum(-hw[0], bv - ev)
+    area = np.where(skew <= _ALIGNED, np.maximum(ou, 0.0) * np.maximum(ov, 0.0), area)
+    # The intersection lies in both footprints; the bound makes a degenerate box's exactly 0 and
+    # keeps the IoU of identical boxes at most 1 despite rounding.
+    min_area = np.minimum(a[:, 3] * a[:, 4], b[:, 3] * b[:, 4])
+    area = np.where(min_area > 0.0, np.clip(area, 0.0, min_area), 0.0)
+    near = (skew > _ALIGNED) & (skew <= _SKEW)
+    if near.any():
+        area[near] = _pair_intersection_points(a[near], b[near])
+    return area
 
 
 def _pair_intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
