@@ -302,12 +302,13 @@ def greedy_match(
         return det_index, trk_index
     if det_index.size <= _GREEDY_LOOP:
         # Few pairs (a tracker sweep): the sequential greedy in Python beats the numpy rounds.
-        taken_d, taken_t = set(), set()
+        dets, trks = det_index.tolist(), trk_index.tolist()
+        taken_d = [False] * (max(dets) + 1)
+        taken_t = [False] * (max(trks) + 1)
         take = []
-        for i, (d, t) in enumerate(zip(det_index.tolist(), trk_index.tolist())):
-            if d not in taken_d and t not in taken_t:
-                taken_d.add(d)
-                taken_t.add(t)
+        for i, d, t in zip(range(len(dets)), dets, trks):
+            if not (taken_d[d] or taken_t[t]):
+                taken_d[d] = taken_t[t] = True
                 take.append(i)
         return det_index[take], trk_index[take]
     # Rounds of simultaneous picks: a pair that comes first (in greedy order) among the remaining
@@ -836,8 +837,29 @@ class _BatchedBackend:
         sel = np.nonzero((gap >= 1) & (gap <= cfg.max_gap))[0]
         if not sel.size:
             return None
-        # One row per (track, missed sweep): track sel[i] repeated gap times, k = 1..gap.
         g = gap[sel]
+        if g.max() == 1:
+            # Every gap is one sweep (the usual case): one fill per track, at the previous sweep, and
+            # the rows are in id order already.
+            r = rows[sel]
+            start = self.last_box[r]
+            end = new_box[sel]
+            filled = interpolate_boxes(start, end, 0.5)
+            if cfg.history > 1:
+                col = (sweep - 1) % cfg.history
+                self.past[r, col] = filled
+                self.flags[r, col] = _VALID | _INTERP
+            hits = self.hits[r]
+            return _GapFills(
+                np.full(r.size, sweep - 1, dtype=np.int64),
+                self.ids[r],
+                filled,
+                self.cls[r].astype(np.int16),
+                self.score_sum[r] / hits,
+                _fill_velocity(start, end, 2.0, cfg.sweep_hz),
+                hits,
+            )
+        # One row per (track, missed sweep): track sel[i] repeated gap times, k = 1..gap.
         entry = np.repeat(sel, g)
         k = np.arange(entry.size) - np.repeat(np.cumsum(g) - g, g) + 1
         steps = gap[entry] + 1
