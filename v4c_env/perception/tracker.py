@@ -651,6 +651,21 @@ _VEL = np.arange(7, 10)
 _VALID, _INTERP = 1, 2  # bits of the history flags
 
 
+_RING_COLUMNS: dict = {}
+
+
+def _ring_columns(sweep: int, horizon: int, ring: int) -> np.ndarray:
+    """(horizon,) ring-buffer columns of sweeps sweep - horizon + 1 .. sweep (read-only, cached)."""
+    key = (sweep % ring, horizon, ring)
+    cols = _RING_COLUMNS.get(key)
+    if cols is None:
+        cols = (sweep - horizon + 1 + np.arange(horizon)) % ring
+        cols.flags.writeable = False
+        if len(_RING_COLUMNS) < 4096:
+            _RING_COLUMNS[key] = cols
+    return cols
+
+
 class _BatchedBackend:
     """All tracks of a sweep at once; equals the filterpy backend to rounding.
 
@@ -913,13 +928,13 @@ class _BatchedBackend:
         self._bind()
 
     def history(self, track_ids, horizon, sweep, timestamps):
-        rows = np.searchsorted(self.ids, track_ids)[:, None]
-        cols = (sweep - horizon + 1 + np.arange(horizon)) % self.config.history
-        flags = self.flags[rows, cols]
-        valid = (flags & _VALID) != 0
-        boxes = self.past[rows, cols]  # 0 where not valid
+        rows = np.searchsorted(self.ids, track_ids)
+        cols = _ring_columns(sweep, horizon, self.config.history)
+        flags = self.flags[rows[:, None], cols]
+        boxes = self.past[rows[:, None], cols]  # 0 where not valid
+        # flags are 0, _VALID or _VALID | _INTERP
         return TrackHistory(
-            track_ids.copy(), self.cls[rows].astype(np.int16), boxes, valid, (flags & _INTERP) != 0, timestamps
+            track_ids.copy(), self.cls[rows].astype(np.int16), boxes, flags != 0, flags > _VALID, timestamps
         )
 
     def live_ids(self) -> np.ndarray:
@@ -1045,8 +1060,12 @@ class Tracker:
             unknown = ~np.isin(track_ids, live)
             if unknown.any():
                 raise ValueError(f"history: track_ids {track_ids[unknown][:5].tolist()} are not live tracks")
-        sweeps = self._sweep - horizon + 1 + np.arange(horizon)
-        timestamps = np.where(sweeps >= 0, self._timestamps[sweeps % self._timestamps.shape[0]], 0)
+        ring = self._timestamps.shape[0]
+        if self._sweep + 1 >= horizon:  # every sweep of the window has happened
+            timestamps = self._timestamps[_ring_columns(self._sweep, horizon, ring)]
+        else:
+            sweeps = self._sweep - horizon + 1 + np.arange(horizon)
+            timestamps = np.where(sweeps >= 0, self._timestamps[sweeps % ring], 0)
         return self._impl.history(track_ids, horizon, self._sweep, timestamps)
 
     def state(self) -> TrackerState:
