@@ -749,18 +749,30 @@ class _BatchedBackend:
         With H = [I7 | 0] and a diagonal S, the gain K has one entry per observed row (K_d) and one per
         velocity row (K_v); every entry of I - K H, (I - K H) P, their product with (I - K H)^T and
         K K^T is a sum of at most two non-zero products, so the order of the dense products does not
-        matter.
+        matter, and K = P H^T inv(S) takes the reciprocal of S as filterpy does: the states and
+        covariances come out bit-identical to filterpy's (which keeps exact IoU ties breaking alike).
         """
         f = self.table[rows, :_T_FILTER]
         x = f[:, _T_X]
         Pd, Pxv, Pvx, Pvv = f[:, _T_PD], f[:, _T_PXV], f[:, _T_PVX], f[:, _T_PVV]
-        pred, obs = orientation_correction(x[:, 3], z[:, 3])
+        # orientation_correction, less the wrap of the prediction: theta is kept in [-pi, pi) by
+        # births and updates, and the prediction does not move it.
+        pred = x[:, 3]
+        obs = wrap_angle(z[:, 3])
+        diff = np.abs(obs - pred)
+        flip = (diff > np.pi / 2) & (diff < 3 * np.pi / 2)
+        if flip.any():
+            pred = np.where(flip, wrap_angle(pred + np.pi), pred)
+        seam = np.abs(obs - pred) >= 3 * np.pi / 2
+        if seam.any():
+            pred = np.where(seam, pred + np.where(obs > 0, 2 * np.pi, -2 * np.pi), pred)
         x[:, 3] = pred
         z[:, 3] = obs
         y = z - x[:, :DIM_Z]
         S = Pd + 1.0  # H P H^T + R, diagonal
-        Kd = Pd / S
-        Kv = Pvx / S[:, :3]
+        SI = 1.0 / S  # filterpy multiplies by inv(S), exactly 1 / S for a diagonal S
+        Kd = Pd * SI
+        Kv = Pvx * SI[:, :3]
         x[:, :DIM_Z] += Kd * y
         x[:, DIM_Z:] += Kv * y[:, :3]
         A = 1.0 - Kd  # diagonal of I - K H on the observed rows; -Kv below it
@@ -801,7 +813,7 @@ class _BatchedBackend:
             # Rows in id order, so that the gap fills come out sorted.
             order = np.argsort(matched_trk)
             rows, matched_det = matched_trk[order], matched_det[order]
-            new_box = self._update(rows, boxes[matched_det][:, BOX_TO_STATE])[:, STATE_TO_BOX]
+            new_box = self._update(rows, boxes[matched_det[:, None], BOX_TO_STATE])[:, STATE_TO_BOX]
             self.tsu[rows] = 0
             self.hits[rows] += 1
             self.score_sum[rows] += scores[matched_det]
@@ -907,20 +919,18 @@ class _BatchedBackend:
         if n + b > self._buffers[0].shape[0]:
             self._allocate(max(2 * (n + b), 64))
         meta, table, past, flags = (buf[n : n + b] for buf in self._buffers)
-        state = boxes[dets][:, BOX_TO_STATE]
-        state[:, 3] = wrap_angle(state[:, 3])
+        box = boxes[dets]
+        box[:, 6] = wrap_angle(box[:, 6])
         meta[:, _META_ID] = self.next_id + np.arange(b)
         meta[:, _META_CLS] = class_ids[dets]
-        meta[:, _META_TSU] = 0
-        meta[:, _META_HITS] = 1
-        meta[:, _META_LAST] = sweep
-        table[:, :DIM_Z] = state
+        meta[:, _META_TSU:] = (0, 1, sweep)  # time since update, hits, last sweep
+        table[:, :DIM_Z] = box[:, BOX_TO_STATE]
         table[:, DIM_Z:DIM_X] = 0.0
         table[:, DIM_X:_T_FILTER] = _P0_PACKED
         table[:, _T_SCORE] = scores[dets]
-        table[:, _T_BOX] = state[:, STATE_TO_BOX]
+        table[:, _T_BOX] = box
         past[:] = 0.0
-        past[:, col] = table[:, _T_BOX]
+        past[:, col] = box
         flags[:] = 0
         flags[:, col] = _VALID
         self.next_id += b
