@@ -181,6 +181,46 @@ def test_parallel_greedy_is_the_sequential_greedy(num_p, num_g, density, seed):
     assert np.array_equal(ours, _sequential_greedy(pnode, gnode, rank, dist, gnode, num_p))
 
 
+
+def _looped_average_precision(matched, hit, fp_prof, cls, num_gt):
+    """The official AP, one cell at a time: the oracle of F._average_precision."""
+    num_t, num_s, num_p = matched.shape
+    bounds = np.searchsorted(cls, np.arange(num_gt.shape[1] + 1))
+    ap = np.full((num_s, num_gt.shape[1], num_t), np.nan)
+    for s, c in zip(*np.nonzero(num_gt)):
+        a, b = bounds[c], bounds[c + 1]
+        for t in range(num_t):
+            tp = hit[t, s, a:b][matched[t, s, a:b] | (fp_prof[a:b] == s)]
+            if not tp.any():
+                ap[s, c, t] = 0.0
+                continue
+            tp_cum = np.cumsum(tp).astype(float)
+            precision = tp_cum / np.arange(1, len(tp) + 1)
+            recall = tp_cum / float(num_gt[s, c])
+            ap[s, c, t] = np.mean(np.interp(np.linspace(0, 1, 101), recall, precision, right=0))
+    return ap
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    num_p=st.integers(0, 160),
+    max_gt=st.integers(1, 40),
+    hit_rate=st.floats(0.0, 1.0),
+    seed=st.integers(0, 2**31),
+)
+def test_vectorised_average_precision_is_the_per_cell_loop(num_p, max_gt, hit_rate, seed):
+    rng = np.random.default_rng(seed)
+    num_t, num_s, num_c = len(F.DISTANCE_THRESHOLDS_M), len(PROFILES), len(CATEGORIES)
+    classes = rng.choice(num_c, size=rng.integers(1, 5), replace=False)
+    cls = np.sort(rng.choice(classes, size=num_p))
+    num_gt = np.zeros((num_s, num_c), dtype=np.int64)
+    num_gt[:, classes] = rng.integers(0, max_gt + 1, size=(num_s, len(classes)))
+    matched = rng.random((num_t, num_s, num_p)) < rng.random()
+    hit = matched & (rng.random((num_t, num_s, num_p)) < hit_rate)
+    fp_prof = rng.integers(0, num_s, size=num_p)
+    ours = F._average_precision(matched, hit, fp_prof, cls, num_gt)
+    np.testing.assert_array_equal(ours, _looped_average_precision(matched, hit, fp_prof, cls, num_gt))
+
 def _perturbed(preds, seed: int, k: int = 5):
     """Noisy multi-mode forecasts, misses and false positives, with tied and distinct scores."""
     rng = np.random.default_rng(seed)

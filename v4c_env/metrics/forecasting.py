@@ -545,6 +545,87 @@ def _greedy(pnode, gnode, rank, dist, gidx, num_pnodes, num_gnodes):
     return won
 
 
+_RECALL_POINTS = np.linspace(0, 1, NUM_RECALL_SAMPLES)
+
+
+def _average_precision(matched, hit, fp_prof, cls, num_gt) -> np.ndarray:
+    """AP of every (profile, class, threshold) cell, all cells at once.
+
+    A cell's sequence is its class's predictions in priority order that are matched in the cell or
+    fall in its profile as false positives. Its AP is the official
+    `np.mean(np.interp(recall_points, recall, precision, right=0))`, reproduced bit for bit without a
+    loop over cells: the interpolation's bracketing index comes from integer true-positive counts
+    (recall is tp / npos, monotone in tp), and its arithmetic is numpy's own.
+
+    Args:
+        matched, hit: (T, S, P) bool over predictions in priority order (class blocks contiguous).
+        fp_prof: (P,) profile of each prediction's top-scored mode; cls: (P,) its class, sorted.
+        num_gt: (S, C) ground-truth count of each cell.
+
+    Returns:
+        (S, C, T) float64: AP, 0 for a cell with ground truth but no true positive, NaN without.
+    """
+    num_t, num_s, num_p = matched.shape
+    ap = np.full((num_s, NUM_CLASSES, num_t), np.nan)
+    ap[num_gt > 0] = 0.0
+    if num_p == 0:
+        return ap
+    cohort = fp_prof[None, :] == np.arange(num_s)[:, None]
+    include = (matched | cohort[None]) & (num_gt[:, cls] > 0)[None]
+    t_i, s_i, p_i = np.nonzero(include)
+    if len(t_i) == 0:
+        return ap
+    c_i = cls[p_i]
+    tp = hit[t_i, s_i, p_i]
+    # np.nonzero walks (t, s, p) in order and classes are blocks of p, so cells are contiguous runs.
+    cell = (s_i * NUM_CLASSES + c_i) * num_t + t_i
+    first = np.ones(len(cell), dtype=bool)
+    first[1:] = (cell[1:] != cell[:-1])
+    start = np.flatnonzero(first)
+    run = np.cumsum(first) - 1
+    tp_total = np.cumsum(tp)
+    before = (tp_total - tp)[start]
+    tp_cum = tp_total - before[run]
+    count = np.arange(1, len(cell) + 1) - start[run]
+    end = np.append(start[1:], len(cell))
+    scored = tp_cum[end - 1] > 0  # runs without a true positive keep AP 0
+    npos = num_gt.reshape(-1)[cell[start] // num_t]
+    precision = tp_cum / count
+    recall = tp_cum / npos[run].astype(float)
+
+    runs = np.flatnonzero(scored)
+    if len(runs) == 0:
+        return ap
+    r = _RECALL_POINTS[None, :]
+    n = npos[runs][:, None]
+    # k: the largest true-positive count whose recall k / npos is <= r, as float division decides.
+    k = np.floor(r * n).astype(np.int64)
+    k += (k + 1) / n <= r
+    k -= k / n > r
+    # Entries of a run with recall <= r form a prefix (tp_cum is non-decreasing): find its length
+    # by a search on (run, tp_cum), with tp_cum spaced so runs never overlap.
+    span = num_p + 2
+    key = run * span + tp_cum
+    query = runs[:, None] * span + np.minimum(k, span - 1)
+    lo, hi = start[runs][:, None], end[runs][:, None]
+    j = np.searchsorted(key, query, side="right") - 1  # bracketing entry, lo - 1 when below the run
+    below = j < lo
+    j = np.maximum(j, lo)
+    last = hi - 1
+    nxt = np.minimum(j + 1, last)
+    x0, y0 = recall[j], precision[j]
+    with np.errstate(divide="ignore", invalid="ignore"):  # only where a later np.where discards it
+        slope = (precision[nxt] - y0) / (recall[nxt] - x0)
+        value = slope * (r - x0) + y0
+    value = np.where((j == last) | (x0 == r), y0, value)
+    value = np.where(r > recall[last], 0.0, value)  # right=0
+    value = np.where(below, precision[lo], value)  # left defaults to the first precision
+    sums = np.add.reduce(value, axis=1) / NUM_RECALL_SAMPLES
+    c_run = cell[start[runs]]
+    ap[c_run // (NUM_CLASSES * num_t), (c_run // num_t) % NUM_CLASSES, c_run % num_t] = sums
+    return ap
+
+
 def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m, compat, where):
     p_all = len(pred)
     k_max = pred.trajectories.shape[1]
@@ -692,43 +773,31 @@ def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m,
     base_o = won_base[:, :, order]
     fp_prof_o = fp_prof[order]
     cls_o = p_cls[order]
-    bounds = np.searchsorted(cls_o, np.arange(NUM_CLASSES + 1))
-    recall_points = np.linspace(0, 1, NUM_RECALL_SAMPLES)
-    counts = np.arange(1, num_p + 1, dtype=float)
+    ap = _average_precision(matched_o, hit_o, fp_prof_o, cls_o, num_gt)
 
-    ap = np.full((NUM_PROFILES, NUM_CLASSES, NUM_THRESHOLDS), np.nan)
     ade = np.full((NUM_PROFILES, NUM_CLASSES), np.nan)
     fde = np.full((NUM_PROFILES, NUM_CLASSES), np.nan)
+    bounds = np.searchsorted(cls_o, np.arange(NUM_CLASSES + 1))
+    t = TP_THRESHOLD_INDEX
     for s, c in zip(*np.nonzero(num_gt)):
         a, b = bounds[c], bounds[c + 1]
-        npos = num_gt[s, c]
-        cohort = fp_prof_o[a:b] == s
-        for t in range(NUM_THRESHOLDS):
-            mt = matched_o[t, s, a:b]
-            incl = mt | cohort
-            tp = hit_o[t, s, a:b][incl]
-            if not tp.any():
-                ap[s, c, t] = 0
-                if t == TP_THRESHOLD_INDEX:
-                    ade[s, c] = fde[s, c] = MAX_DISPLACEMENT_M
-                continue
-            tp_cum = np.cumsum(tp).astype(float)
-            # fp_cum + tp_cum is exactly 1, 2, 3, ... (integer counts), the official denominator.
-            precision = tp_cum / counts[: len(tp)]
-            recall = tp_cum / float(npos)
-            # np.mean of 101 values is add.reduce / 101, bit for bit; calling it directly saves time.
-            ap[s, c, t] = np.add.reduce(np.interp(recall_points, recall, precision, right=0)) / NUM_RECALL_SAMPLES
-            if t == TP_THRESHOLD_INDEX:
-                be = base_o[t, s, a:b][mt]
-                ade[s, c] = min(float(np.mean(e_ade[be])), MAX_DISPLACEMENT_M)
-                fde[s, c] = min(float(np.mean(e_fde[be])), MAX_DISPLACEMENT_M)
+        mt = matched_o[t, s, a:b]
+        if not hit_o[t, s, a:b].any():
+            ade[s, c] = fde[s, c] = MAX_DISPLACEMENT_M
+            continue
+        be = base_o[t, s, a:b][mt]
+        # np.mean of a float64 vector is add.reduce / n, bit for bit.
+        ade[s, c] = min(float(np.add.reduce(e_ade[be]) / len(be)), MAX_DISPLACEMENT_M)
+        fde[s, c] = min(float(np.add.reduce(e_fde[be]) / len(be)), MAX_DISPLACEMENT_M)
 
     if compat == "av2":
-        map_f = np.full((NUM_PROFILES, NUM_CLASSES), np.nan)
-        for s, c in zip(*np.nonzero(num_gt)):
-            map_f[s, c] = round(np.mean(ap[s, c].tolist()), NUM_DECIMALS)
-            ade[s, c] = round(np.float64(ade[s, c]), NUM_DECIMALS)
-            fde[s, c] = round(np.float64(fde[s, c]), NUM_DECIMALS)
+        # The official round(np.mean(list of 4 APs), 3) per cell; np.mean over the last axis and
+        # np.round give the same bits row by row (tested), NaN where there is no ground truth.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            map_f = np.round(np.mean(ap, axis=-1), NUM_DECIMALS)
+        ade = np.round(ade, NUM_DECIMALS)
+        fde = np.round(fde, NUM_DECIMALS)
     else:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
