@@ -364,3 +364,20 @@ def test_episode_metrics_equal_v4c_evaluate_on_pickles(tmp_path):
     assert nan_as_none(ours["non_linear_mAP_F"]) == summary["per_profile"]["non-linear"]["mAP_F"]
     assert nan_as_none(ours["ADE"]) == summary["mean_ADE"]
     assert nan_as_none(ours["FDE"]) == summary["mean_FDE"]
+
+
+def test_map_polylines_are_resampled_evenly_along_their_length():
+    from v4c_env.env import _resample
+
+    rng = np.random.default_rng(0)
+    xy = rng.normal(0, 10, (50, 12, 2))
+    xy[:5, 3] = xy[:5, 2]  # zero-length segments
+    xy[5] = xy[5, :1]  # a polyline of zero length
+    count = rng.integers(2, 13, 50)
+    got = _resample(xy, count, 20)
+    for i in range(50):
+        line = xy[i, : count[i]]
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+        t = np.linspace(0, s[-1], 20)
+        expected = np.stack([np.interp(t, s, line[:, 0]), np.interp(t, s, line[:, 1])], axis=1)
+        np.testing.assert_allclose(got[i], expected, atol=1e-9)

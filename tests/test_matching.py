@@ -112,10 +112,12 @@ def test_past_distance_is_the_mean_over_shared_steps(p, g, h, seed):
                 assert d[i, j] == pytest.approx(expected, rel=1e-12)
             else:
                 assert np.isinf(d[i, j])
-    pruned = distances(track_xy, track_mask, gt_xy, gt_mask, "past", max_m=1.0)
-    near = d < 1.0
-    np.testing.assert_array_equal(pruned[near], d[near])
-    assert (pruned[~near] >= 1.0).all()
+    for over in ("t0", "past"):  # pruning (max_m) keeps every distance below max_m, bit for bit
+        full = distances(track_xy, track_mask, gt_xy, gt_mask, over)
+        pruned = distances(track_xy, track_mask, gt_xy, gt_mask, over, max_m=1.0)
+        near = full < 1.0
+        np.testing.assert_array_equal(pruned[near], full[near])
+        assert (pruned[~near] >= 1.0).all()
     for strategy in ("one_to_one_past", "many_to_one_past"):
         m = match(track_xy, track_mask, gt_xy, gt_mask, strategy)
         assert (m.distance[m.matched] < 2.0).all()

@@ -370,7 +370,7 @@ class V4CForecastEnv(gym.Env):
         """Tracks of the current sweep, nearest first, cut to max_tracks."""
         tracks = self._tracks
         ego_xy, _ = self._ego_pose(self._sweep)
-        order = np.argsort(np.linalg.norm(tracks.boxes[:, :2] - ego_xy, axis=1), kind="stable")
+        order = np.argsort(_norm(tracks.boxes[:, :2] - ego_xy), kind="stable")
         return order[: self.config.max_tracks], max(0, len(tracks) - self.config.max_tracks)
 
     # ------------------------------------------------------------------ observation
@@ -431,13 +431,12 @@ class V4CForecastEnv(gym.Env):
         groups = ((m.lanes, 0), (m.lane_left_boundaries, 1), (m.lane_right_boundaries, 1), (m.crosswalks, 2))
         points, types = [], []
         for polylines, kind in groups:
-            for line, ok in zip(polylines.points, polylines.mask):
-                xy = line[ok, :2]
-                if len(xy) >= 2:
-                    points.append(_resample(xy, self.config.map_points))
-                    types.append(kind)
-        p = np.array(points).reshape(-1, self.config.map_points, 2)
-        return p, np.ones(p.shape[:2], bool), np.array(types, np.int64)
+            count = polylines.mask.sum(axis=1)
+            keep = count >= 2
+            points.append(_resample(polylines.points[keep, :, :2], count[keep], self.config.map_points))
+            types.append(np.full(int(keep.sum()), kind, np.int64))
+        p = np.concatenate(points)
+        return p, np.ones(p.shape[:2], bool), np.concatenate(types)
 
     @staticmethod
     def _map_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -452,8 +451,8 @@ class V4CForecastEnv(gym.Env):
         out_mask = np.zeros((c.max_map_polylines, c.map_points), np.int8)
         out_type = np.zeros(c.max_map_polylines, np.int64)
         if len(points):
-            maybe = np.flatnonzero(np.linalg.norm(self._map_centre - ego_xy, axis=1) - self._map_radius < c.map_radius_m)
-            dist = np.linalg.norm(points[maybe] - ego_xy, axis=-1).min(axis=1)
+            maybe = np.flatnonzero(_norm(self._map_centre - ego_xy) - self._map_radius < c.map_radius_m)
+            dist = _norm(points[maybe] - ego_xy).min(axis=1)
             keep = dist < c.map_radius_m
             near = maybe[keep][np.argsort(dist[keep], kind="stable")][: c.max_map_polylines]
             k = len(near)
@@ -631,6 +630,11 @@ def _empty_targets(max_tracks: int) -> dict:
     }
 
 
+def _norm(xy: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis (..., 2), cheaper than np.linalg.norm on small arrays."""
+    return np.sqrt(np.einsum("...c,...c->...", xy, xy))
+
+
 def _rotation(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s], [s, c]])
@@ -658,10 +662,29 @@ def _features(boxes: np.ndarray, valid: np.ndarray, ego_xy: np.ndarray, ego_yaw:
     return np.clip(out, -POSITION_BOUND_M, POSITION_BOUND_M).astype(np.float32)
 
 
-def _resample(xy: np.ndarray, num: int) -> np.ndarray:
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= 0:
-        return np.repeat(xy[:1], num, axis=0)
-    t = np.linspace(0.0, s[-1], num)
-    return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=1)
+def _resample(xy: np.ndarray, count: np.ndarray, num: int) -> np.ndarray:
+    """Polylines resampled to `num` points evenly spaced along their length.
+
+    Args:
+        xy: (M, P, 2) points, the first count[i] of row i valid; count: (M,) >= 2.
+
+    Returns:
+        (M, num, 2); a polyline of zero length repeats its first point.
+    """
+    m, p = xy.shape[:2]
+    if m == 0:
+        return np.zeros((0, num, 2))
+    step = np.diff(xy, axis=1)
+    seg = np.sqrt(np.einsum("mpc,mpc->mp", step, step))
+    seg[np.arange(p - 1)[None, :] >= (count - 1)[:, None]] = 0.0  # padding adds no length
+    s = np.concatenate([np.zeros((m, 1)), np.cumsum(seg, axis=1)], axis=1)  # (M, P) arc length
+    t = np.linspace(0.0, 1.0, num)[None, :] * s[:, -1:]  # (M, num)
+    # Segment j holds t when s[j] <= t, the last such j before the last point.
+    j = (s[:, None, 1:] <= t[:, :, None]).sum(axis=-1)
+    j = np.minimum(j, (count - 2)[:, None])
+    rows = np.arange(m)[:, None]
+    s0, length = s[rows, j], seg[rows, j]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(length > 0, (t - s0) / length, 0.0)
+    frac = np.clip(frac, 0.0, 1.0)[..., None]
+    return xy[rows, j] * (1.0 - frac) + xy[rows, j + 1] * frac

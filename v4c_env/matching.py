@@ -74,20 +74,13 @@ def distances(
             f"histories disagree: track_xy {track_xy.shape}, track_mask {np.shape(track_mask)}, "
             f"gt_xy {gt_xy.shape}, gt_mask {np.shape(gt_mask)}"
         )
-    if over == "t0":
-        d = np.linalg.norm(track_xy[:, None, -1] - gt_xy[None, :, -1], axis=-1)
-        ok = track_mask[:, None, -1] & gt_mask[None, :, -1]
-        return np.where(ok, d, np.inf)
-    if over != "past":
+    if over not in ("t0", "past"):
         raise ValueError(f"distance must be 't0' or 'past', got {over!r}")
     out = np.full((p, g), np.inf)
-    # A pair both present now, d_now apart over n shared steps, has a mean of at least d_now / n.
-    now = np.linalg.norm(track_xy[:, None, -1] - gt_xy[None, :, -1], axis=-1)
-    both_now = track_mask[:, None, -1] & gt_mask[None, :, -1]
-    shared = track_mask.astype(np.float32) @ gt_mask.T.astype(np.float32)
-    with np.errstate(invalid="ignore"):  # inf * 0 shared steps: no bound, the pair is computed
-        far = both_now & (now >= max_m * shared)
-    rows, cols = np.nonzero(~far & (shared > 0))
+    if over == "t0":
+        track_mask, gt_mask = track_mask[:, -1:], gt_mask[:, -1:]
+        track_xy, gt_xy = track_xy[:, -1:], gt_xy[:, -1:]
+    rows, cols = _candidate_pairs(track_xy, track_mask, gt_xy, gt_mask, max_m)
     both = track_mask[rows] & gt_mask[cols]  # (K, H)
     diff = track_xy[rows] - gt_xy[cols]
     d = np.sqrt(np.einsum("khc,khc->kh", diff, diff))
@@ -96,6 +89,28 @@ def distances(
     with np.errstate(invalid="ignore", divide="ignore"):
         out[rows, cols] = np.where(count > 0, total / count, np.inf)
     return out
+
+
+def _candidate_pairs(track_xy, track_mask, gt_xy, gt_mask, max_m) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the pairs whose distance may be below max_m: all pairs sharing a step, less
+    those whose histories lie in discs more than max_m apart (every step's distance, hence the mean,
+    is at least the gap between the discs)."""
+    shares = (track_mask.astype(np.float32) @ gt_mask.T.astype(np.float32)) > 0
+    if np.isfinite(max_m):
+        tc, tr = _disc(track_xy, track_mask)
+        gc, gr = _disc(gt_xy, gt_mask)
+        diff = tc[:, None] - gc[None]
+        gap = np.sqrt(np.einsum("pgc,pgc->pg", diff, diff)) - tr[:, None] - gr[None]
+        shares &= gap < max_m + 1e-6 * (1.0 + max_m)  # slack for the rounding of the bound
+    return np.nonzero(shares)
+
+
+def _disc(xy: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (n, 2) and radius (n,) of a disc holding each history's valid points."""
+    w = mask[..., None]
+    centre = np.where(w, xy, 0.0).sum(axis=1) / np.maximum(mask.sum(axis=1), 1)[:, None]
+    off = np.where(w, xy - centre[:, None], 0.0)
+    return centre, np.sqrt(np.einsum("nhc,nhc->nh", off, off).max(axis=1, initial=0.0))
 
 
 def match(
