@@ -5,13 +5,14 @@ height, yaw, with length along the heading. The BEV footprint of a box is the re
 length and width rotated by yaw; the 3-D intersection is the BEV intersection times the overlap
 of the vertical extents [z - h/2, z + h/2].
 
-The kernel works on aligned pairs: the intersection of two convex quadrilaterals is the convex
-polygon whose vertices are the corners of each box inside the other plus the crossings of their
-edges, so it gathers those (at most 4 + 4 + 16) points, orders them by angle around their mean
-and takes the shoelace area. That needs no per-pair branching, so thousands of pairs cost a few
-numpy calls. Matrix functions (N x M) first discard pairs whose circumscribed circles are apart,
-which is most pairs in a driving scene, and run the kernel on the rest only, in chunks, so that a
-sweep with thousands of boxes stays within memory.
+The kernel works on pairs of boxes, stacked field first as (7, 2, P) so that every numpy call
+handles both boxes of all P pairs along a long last axis: it clips each edge of each box to the
+other box's slabs and sums the clipped edges' cross products (Green's theorem), with no per-pair
+branching, so thousands of pairs cost a few numpy calls; nearly aligned pairs fall back to a
+vertex kernel (corners inside the other box plus edge crossings, ordered by angle, shoelace area)
+and exactly aligned ones to the rectangle overlap. Matrix functions (N x M) first discard pairs
+whose circumscribed circles are apart, which is most pairs in a driving scene, and run the kernel
+on the rest only, in chunks, so that a sweep with thousands of boxes stays within memory.
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ _NEXT = np.r_[1:24, 0]  # successor of each of the 24 candidate vertices, cyclic
 
 def _pair_intersection_points(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(P,) BEV intersection areas of aligned pairs of (P, 7) boxes, unchecked, from the vertices of
-    the intersection polygon (robust for any pair; `_pair_intersection_kernel` uses it only for
+    the intersection polygon (robust for any pair; `_stacked_intersection_kernel` uses it only for
     nearly but not quite aligned footprints, where edge clipping is ill-conditioned).
 
     Both boxes of a pair are processed as one (2, P) stack, and x and y are kept in separate
@@ -156,108 +157,148 @@ def _pair_intersection_points(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # rectangle), and up to which edge clipping, dividing by the sine, is left to the vertex kernel.
 _ALIGNED = 1e-9
 _SKEW = 1e-6
+# A box's corners counter-clockwise from front-left, then its edges corner[i] -> corner[i + 1], along
+# its length (U, times l) and width (V, times w) axes: the corners are (+-l/2, +-w/2).
+_CORNER_EDGE_U = np.array([0.5, -0.5, -0.5, 0.5, -1.0, 0.0, 1.0, 0.0])[:, None]
+_CORNER_EDGE_V = np.array([0.5, 0.5, -0.5, -0.5, 0.0, -1.0, 0.0, 1.0])[:, None]
 
 
-def _pair_intersection_kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(P,) BEV intersection areas of aligned pairs of (P, 7) boxes, unchecked.
+def _stacked_intersection_kernel(g: np.ndarray) -> np.ndarray:
+    """(P,) BEV intersection areas of pairs of boxes stacked field first, g = (7, 2, P) with
+    g[:, 0] the first box of each pair (a) and g[:, 1] the second (b); unchecked.
 
     Green's theorem on the boundary of the intersection: it consists of the part of each edge of
     a inside b and of each edge of b inside a (each a single segment, the boxes being convex), so
-    area = sum over those segments p + t r, t in [t0, t1], of (t1 - t0) cross(p, r) / 2, with the
-    segments clipped in the other box's frame (slab clipping, no branching) and cross products
-    taken about a's centre. Two aligned footprints (relative yaw a multiple of pi/2, where edges
-    can coincide) take the exact rectangle overlap instead; nearly aligned ones the vertex kernel.
-    The tracker calls this with ~100 pairs a sweep, where the number of numpy calls sets the cost.
+    area = sum over those segments p + t r, t in [t0, t1], of (t1 - t0) cross(p, r) / 2, with p
+    taken about a's centre and each segment clipped against the other box's slabs in that box's
+    axes (slab clipping, no branching). Aligned footprints (relative yaw a multiple of pi/2, where
+    edges coincide and the clipping divides by zero) take the exact rectangle overlap instead;
+    nearly aligned ones the vertex kernel.
+
+    The tracker calls this with ~100 pairs a sweep, where the number of numpy calls, not their
+    size, sets the cost: every array keeps the pairs on its last axis (numpy's inner loops are then
+    long) and both boxes of a pair, both axes of a point, go through each call together.
     """
-    p = a.shape[0]
+    p = g.shape[2]
     if p == 0:
         return np.zeros(0)
-    ab = np.stack([a, b])  # (2, P, 7)
-    ca, cb = np.cos(ab[..., 6])
-    sa, sb = np.sin(ab[..., 6])
-    dx = b[:, 0] - a[:, 0]
-    dy = b[:, 1] - a[:, 1]
-    c = ca * cb + sa * sb  # cos and sin of b's yaw relative to a's
-    s = ca * sb - sa * cb
-    bu = dx * ca + dy * sa  # b's centre in a's frame
-    bv = dy * ca - dx * sa
-    # Axis 0: a's edges in b's frame (rotated by -s); axis 1: b's edges in a's frame.
-    cu = np.stack([-(c * bu + s * bv), bu])[..., None]
-    cv = np.stack([s * bu - c * bv, bv])[..., None]
-    hl = 0.5 * ab[..., 3]
-    hw = 0.5 * ab[..., 4]
-    ss = np.stack([-s, s])
-    chl = (c * hl)[..., None]
-    chw = (c * hw)[..., None]
-    shl = (ss * hl)[..., None]
-    shw = (ss * hw)[..., None]
-    pu = cu + chl * _SX - shw * _SY  # (2, P, 4) corners
-    pv = cv + shl * _SX + chw * _SY
-    ru = chl * _RU - shw * _RV  # (2, P, 4) edge vectors
-    rv = shl * _RU + chw * _RV
-    lu = hl[::-1, :, None]  # the other box's half sizes
-    lv = hw[::-1, :, None]
+    c = np.cos(g[6])  # (2, P): a, b
+    s = np.sin(g[6])
+    # Row 0: b's yaw relative to a's as seen from b, i.e. turned by -(yaw_b - yaw_a); row 1: +.
+    cos_rel = c * c[::-1] + s * s[::-1]
+    sin_rel = s * c[::-1] - c * s[::-1]
+    dx = g[0, 1] - g[0, 0]  # the difference first: city coordinates reach 1e4 m
+    dy = g[1, 1] - g[1, 0]
+    # centre[:, k]: b's centre minus a's, in box k's axes (u along its length, v along its width).
+    centre = np.empty((2, 2, p))
+    np.add(dx * c, dy * s, out=centre[0])
+    np.subtract(dy * c, dx * s, out=centre[1])
+    # Corners and edges (u / v, box, 8, P): a's in b's axes about a's centre, b's in a's axes about
+    # a's centre; both halves then share an origin, as Green's sum needs.
+    lu = _CORNER_EDGE_U * g[3][:, None, :]
+    lv = _CORNER_EDGE_V * g[4][:, None, :]
+    cr = cos_rel[:, None, :]
+    sr = sin_rel[:, None, :]
+    geo = np.empty((2, 2, 8, p))
+    np.subtract(cr * lu, sr * lv, out=geo[0])
+    np.add(sr * lu, cr * lv, out=geo[1])
+    geo[:, 1, :4] += centre[:, 0, None, :]
+    start, step = geo[:, :, :4], geo[:, :, 4:]
+    # Slabs of the clipping box about a's centre: b's, centred at centre[:, 1] (in b's axes), clip
+    # a's edges; a's, centred at 0, clip b's.
+    half = 0.5 * g[3:5, ::-1]  # (l / w, box, P): the clipping box's half sizes
+    middle = np.zeros((2, 2, p))
+    middle[:, 0] = centre[:, 1]
+    low = (middle - half)[:, :, None, :]
+    high = (middle + half)[:, :, None, :]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # aligned pairs, replaced below
-        ta = (-lu - pu) / ru
-        tb = (lu - pu) / ru
-        tc = (-lv - pv) / rv
-        td = (lv - pv) / rv
-    t0 = np.maximum(np.maximum(np.minimum(ta, tb), np.minimum(tc, td)), 0.0)
-    t1 = np.minimum(np.minimum(np.maximum(ta, tb), np.maximum(tc, td)), 1.0)
-    length = np.maximum(t1 - t0, 0.0)
-    # a's edges about a's centre: cross(p, r) = 2 hl hw each.
-    area = (hl[0] * hw[0]) * length[0].sum(axis=1) + 0.5 * (length[1] * (pu[1] * rv[1] - pv[1] * ru[1])).sum(axis=1)
-    skew = np.abs(c * s)
-    straight = np.abs(c) >= np.abs(s)
-    eu = np.where(straight, hl[1], hw[1])  # b's half extents along a's axes when aligned
-    ev = np.where(straight, hw[1], hl[1])
-    ou = np.minimum(hl[0], bu + eu) - np.maximum(-hl[0], bu - eu)
-    ov = np.minimum(hw[0], bv + ev) - np.maximum(-hw[0], bv - ev)
-    area = np.where(skew <= _ALIGNED, np.maximum(ou, 0.0) * np.maximum(ov, 0.0), area)
-    # The intersection lies in both footprints; the bound makes a degenerate box's exactly 0 and
-    # keeps the IoU of identical boxes at most 1 despite rounding.
-    min_area = np.minimum(a[:, 3] * a[:, 4], b[:, 3] * b[:, 4])
-    area = np.where(min_area > 0.0, np.clip(area, 0.0, min_area), 0.0)
-    near = (skew > _ALIGNED) & (skew <= _SKEW)
+        t_low = (low - start) / step  # (u / v, box, 4 edges, P)
+        t_high = (high - start) / step
+    enter = np.minimum(t_low, t_high)
+    leave = np.maximum(t_low, t_high)
+    t0 = np.maximum(enter[0], enter[1])
+    t1 = np.minimum(leave[0], leave[1])
+    np.maximum(t0, 0.0, out=t0)
+    np.minimum(t1, 1.0, out=t1)
+    # The clipped part of each edge weighs its parameter length (when positive) times cross(p, r).
+    weighted = np.fmax(t1 - t0, 0.0) * (start[0] * step[1] - start[1] * step[0])  # (box, 4, P)
+    w = weighted[0] + weighted[1]
+    # Explicit sums: an axis reduction may sum in another order for P = 1, and both tracker
+    # backends must see identical values whatever the other pairs of the call.
+    area = 0.5 * ((w[0] + w[1]) + (w[2] + w[3]))
+    # The intersection lies in both footprints; the bound makes a degenerate box's exactly 0 (fmax
+    # drops its NaN) and keeps the IoU of identical boxes at most 1 despite rounding.
+    footprint = g[3] * g[4]
+    area = np.fmin(np.fmax(area, 0.0), np.minimum(footprint[0], footprint[1]))
+    skew = np.abs(cos_rel[1] * sin_rel[1])
+    near = skew <= _SKEW
     if near.any():
-        area[near] = _pair_intersection_points(a[near], b[near])
+        aligned = skew <= _ALIGNED
+        if aligned.any():
+            area[aligned] = _aligned_overlap(g[3:5, :, aligned], centre[:, 0, aligned], cos_rel[1, aligned], sin_rel[1, aligned])
+        near &= ~aligned
+        if near.any():
+            area[near] = _pair_intersection_points(g[:, 0, near].T, g[:, 1, near].T)
     return area
 
 
-def _pair_intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    if a.shape[0] <= _PAIR_CHUNK:
-        return _pair_intersection_kernel(a, b)
+def _aligned_overlap(size: np.ndarray, centre: np.ndarray, cos_rel: np.ndarray, sin_rel: np.ndarray) -> np.ndarray:
+    """(k,) exact overlap of footprints whose axes are parallel: size (l / w, box, k), centre (u / v,
+    k) b's centre in a's axes, (cos_rel, sin_rel) b's relative yaw (a multiple of pi/2 to rounding)."""
+    straight = np.abs(cos_rel) >= np.abs(sin_rel)
+    eu = 0.5 * np.where(straight, size[0, 1], size[1, 1])  # b's half extents along a's axes
+    ev = 0.5 * np.where(straight, size[1, 1], size[0, 1])
+    hl, hw = 0.5 * size[0, 0], 0.5 * size[1, 0]
+    ou = np.minimum(hl, centre[0] + eu) - np.maximum(-hl, centre[0] - eu)
+    ov = np.minimum(hw, centre[1] + ev) - np.maximum(-hw, centre[1] - ev)
+    return np.maximum(ou, 0.0) * np.maximum(ov, 0.0)
+
+
+def _stacked_intersection(g: np.ndarray) -> np.ndarray:
+    if g.shape[2] <= _PAIR_CHUNK:
+        return _stacked_intersection_kernel(g)
     return np.concatenate(
-        [
-            _pair_intersection_kernel(a[i : i + _PAIR_CHUNK], b[i : i + _PAIR_CHUNK])
-            for i in range(0, a.shape[0], _PAIR_CHUNK)
-        ]
+        [_stacked_intersection_kernel(g[:, :, i : i + _PAIR_CHUNK]) for i in range(0, g.shape[2], _PAIR_CHUNK)]
     )
 
 
-def _height_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    top = np.minimum(a[:, 2] + 0.5 * a[:, 5], b[:, 2] + 0.5 * b[:, 5])
-    bottom = np.maximum(a[:, 2] - 0.5 * a[:, 5], b[:, 2] - 0.5 * b[:, 5])
-    return np.maximum(top - bottom, 0.0)
+def _stack_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(7, 2, P) field-first stack of aligned pairs of (P, 7) boxes, C-contiguous (the kernel reads
+    each field as a contiguous row)."""
+    g = np.empty((7, 2, a.shape[0]))
+    g[:, 0] = a.T
+    g[:, 1] = b.T
+    return g
 
 
-def _ratio(inter: np.ndarray, area_a: np.ndarray, area_b: np.ndarray) -> np.ndarray:
-    """inter / (area_a + area_b - inter), 0 where the union is empty (two degenerate boxes)."""
-    union = area_a + area_b - inter
-    return np.where(union > 0.0, inter / np.where(union > 0.0, union, 1.0), 0.0)
-
-
-def _pair_iou_3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(P,) 3-D IoU of aligned pairs of checked (P, 7) boxes."""
-    inter = _pair_intersection(a, b) * _height_overlap(a, b)
-    union = a[:, 3] * a[:, 4] * a[:, 5] + b[:, 3] * b[:, 4] * b[:, 5] - inter
+def _stacked_iou_3d(g: np.ndarray) -> np.ndarray:
+    """(P,) 3-D IoU of pairs of checked boxes stacked field first, g = (7, 2, P)."""
+    half_h = 0.5 * g[5]
+    top = g[2] + half_h
+    bottom = g[2] - half_h
+    height = np.minimum(top[0], top[1]) - np.maximum(bottom[0], bottom[1])
+    inter = _stacked_intersection(g) * np.maximum(height, 0.0)
+    volume = g[3] * g[4] * g[5]
+    union = volume[0] + volume[1] - inter
     # A zero union means two empty boxes: IoU 0, not NaN.
     return inter / np.where(union > 0.0, union, np.inf)
 
 
+def _pair_intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(P,) BEV intersection areas of aligned pairs of checked (P, 7) boxes."""
+    return _stacked_intersection(_stack_pairs(a, b))
+
+
+def _pair_iou_3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(P,) 3-D IoU of aligned pairs of checked (P, 7) boxes."""
+    return _stacked_iou_3d(_stack_pairs(a, b))
+
+
 def _pair_iou_bev(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     inter = _pair_intersection(a, b)
-    return _ratio(inter, a[:, 3] * a[:, 4], b[:, 3] * b[:, 4])
+    union = a[:, 3] * a[:, 4] + b[:, 3] * b[:, 4] - inter
+    # 0 where the union is empty (two degenerate boxes).
+    return np.where(union > 0.0, inter / np.where(union > 0.0, union, 1.0), 0.0)
 
 
 def _overlapping_pairs(
