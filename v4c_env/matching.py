@@ -76,10 +76,11 @@ def distances(
         )
     if over not in ("t0", "past"):
         raise ValueError(f"distance must be 't0' or 'past', got {over!r}")
-    out = np.full((p, g), np.inf)
     if over == "t0":
-        track_mask, gt_mask = track_mask[:, -1:], gt_mask[:, -1:]
-        track_xy, gt_xy = track_xy[:, -1:], gt_xy[:, -1:]
+        diff = track_xy[:, None, -1] - gt_xy[None, :, -1]
+        d = np.sqrt(np.einsum("pgc,pgc->pg", diff, diff))
+        return np.where(track_mask[:, None, -1] & gt_mask[None, :, -1], d, np.inf)
+    out = np.full((p, g), np.inf)
     rows, cols = _candidate_pairs(track_xy, track_mask, gt_xy, gt_mask, max_m)
     both = track_mask[rows] & gt_mask[cols]  # (K, H)
     diff = track_xy[rows] - gt_xy[cols]
@@ -106,11 +107,14 @@ def _candidate_pairs(track_xy, track_mask, gt_xy, gt_mask, max_m) -> tuple[np.nd
 
 
 def _disc(xy: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Centre (n, 2) and radius (n,) of a disc holding each history's valid points."""
+    """Centre (n, 2) and radius (n,) of a disc holding each history's valid points (the disc
+    around their bounding box)."""
     w = mask[..., None]
-    centre = np.where(w, xy, 0.0).sum(axis=1) / np.maximum(mask.sum(axis=1), 1)[:, None]
-    off = np.where(w, xy - centre[:, None], 0.0)
-    return centre, np.sqrt(np.einsum("nhc,nhc->nh", off, off).max(axis=1, initial=0.0))
+    lo = np.where(w, xy, np.inf).min(axis=1)
+    hi = np.where(w, xy, -np.inf).max(axis=1)
+    with np.errstate(invalid="ignore"):  # inf - inf: a history with no valid point shares no step
+        centre, half = (lo + hi) / 2, (hi - lo) / 2
+    return centre, np.sqrt(np.einsum("nc,nc->n", half, half))
 
 
 def match(
