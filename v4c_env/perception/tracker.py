@@ -42,7 +42,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
-from v4c_env.perception.boxes import _overlapping_pairs, _pair_iou_3d, iou_3d
+from v4c_env.perception.boxes import _overlapping_pairs, _stacked_iou_3d, iou_3d
 from v4c_env.perception.detections import Detections
 from v4c_env.perception.interpolation import interpolate_boxes
 from v4c_env.taxonomy import NUM_CLASSES
@@ -61,8 +61,6 @@ H = np.eye(DIM_Z, DIM_X)
 P0 = np.diag([10.0] * 7 + [10000.0] * 3)
 Q = np.diag([1.0] * 7 + [0.01] * 3)
 R = np.eye(DIM_Z)
-_Q_DIAG = np.diag(Q).copy()
-_EYE_X = np.eye(DIM_X)
 _DIAG = np.arange(DIM_X)
 
 
@@ -627,25 +625,33 @@ class _FilterpyBackend:
 
 
 # ---------------------------------------------------------------------------------------------------
-# Batched backend: every live track in stacked arrays, rows in birth (= id) order.
+# Batched backend: every live track in stacked arrays, tracks in birth (= id) order.
 
-# Columns of the packed per-track arrays. Births and deaths then cost one concatenation or one
-# compression per array instead of one per field, which matters at ~1,000 sweeps a second.
-_META_ID, _META_CLS, _META_TSU, _META_HITS, _META_LAST = range(5)
+# Rows of the packed per-track arrays, which are stored field first (a field of every track is one
+# contiguous row): predict and update then run along rows of ~100 tracks instead of along rows of a
+# few fields, and births and deaths cost one copy per array. The state is kept in box order
+# [x, y, z, l, w, h, yaw, vx, vy, vz] (the filter's equations are per entry, so the order does not
+# change a value), so that the predicted boxes are rows of the table as they stand.
+_M_ID, _M_CLS, _M_TSU, _M_HITS, _M_LAST = range(5)
 # The covariance is kept as its structurally non-zero entries only: P0, Q, R are diagonal and F only
 # couples each position with its velocity, so P stays zero outside the diagonal and the (position,
-# velocity) 2 x 2 blocks. Columns: diagonal of the 7 observed entries, P[pos, vel], P[vel, pos],
-# P[vel, vel] (3 each). `state()` rebuilds the dense (n, 10, 10).
+# velocity) 2 x 2 blocks. Rows: diagonal of the 7 observed entries (box order), P[pos, vel],
+# P[vel, pos], P[vel, vel] (3 each). `state()` rebuilds the dense (n, 10, 10) in state order.
 _T_X = slice(0, DIM_X)
 _T_PD = slice(DIM_X, DIM_X + 7)
 _T_PXV = slice(DIM_X + 7, DIM_X + 10)
 _T_PVX = slice(DIM_X + 10, DIM_X + 13)
 _T_PVV = slice(DIM_X + 13, DIM_X + 16)
-_T_FILTER = DIM_X + 16  # x and P: the columns an update rewrites
+_T_FILTER = DIM_X + 16  # x and P: the rows an update rewrites
 _T_SCORE = _T_FILTER
 _T_BOX = slice(_T_SCORE + 1, _T_SCORE + 8)
 _T_WIDTH = _T_SCORE + 8
-_P0_PACKED = np.concatenate([np.diag(P0)[:7], P0[:3, 7:].diagonal(), P0[7:, :3].diagonal(), np.diag(P0)[7:]])
+_STATE_ROWS = np.r_[BOX_TO_STATE, 7:10]  # table rows of the state in state order
+# A new track's filter rows (velocity 0, P = P0; the box rows are overwritten).
+_BIRTH_FILTER = np.concatenate(
+    [np.zeros(DIM_X), np.diag(P0)[:7], P0[:3, 7:].diagonal(), P0[7:, :3].diagonal(), np.diag(P0)[7:]]
+)[:, None]
+_BIRTH_META = np.array([0, 1])[:, None]  # time since update, hits
 _POS = np.arange(3)
 _VEL = np.arange(7, 10)
 _VALID, _INTERP = 1, 2  # bits of the history flags
@@ -669,10 +675,11 @@ def _ring_columns(sweep: int, horizon: int, ring: int) -> np.ndarray:
 class _BatchedBackend:
     """All tracks of a sweep at once; equals the filterpy backend to rounding.
 
-    Per track (rows in id order): `meta` (n, 5) int64 = id, class, time since update, hits, sweep of
-    the last update; `table` (n, 118) float64 = state x (10), covariance P (100), score sum, last
-    output box (7); `past` (n, history, 7) ring buffer of output boxes, column = sweep % history,
-    with `flags` (n, history) int8 bits valid / interpolated. Attributes ids, x, P, ... are views.
+    Per track (columns in id order): `meta` (5, n) int64 = id, class, time since update, hits, sweep
+    of the last update; `table` (34, n) float64 = state x (10, box order), packed covariance P (16),
+    score sum, last output box (7); per track (rows in id order): `past` (n, history, 7) ring buffer
+    of output boxes, column = sweep % history, with `flags` (n, history) int8 bits valid /
+    interpolated. Attributes ids, x, Pd, ... are views.
     """
 
     def __init__(self, config: TrackerConfig):
@@ -682,19 +689,22 @@ class _BatchedBackend:
         self.next_id = 0
 
     def _allocate(self, capacity: int) -> None:
-        # Buffers with spare rows: a birth writes into them instead of copying every track's
+        # Buffers with spare tracks: a birth writes into them instead of copying every track's
         # history, and a death compacts in place.
         h = self.config.history
         old = getattr(self, "_buffers", None)
         self._buffers = (
-            np.zeros((capacity, 5), dtype=np.int64),
-            np.zeros((capacity, _T_WIDTH)),
+            np.zeros((5, capacity), dtype=np.int64),
+            np.zeros((_T_WIDTH, capacity)),
             np.zeros((capacity, h, 7)),
             np.zeros((capacity, h), dtype=np.int8),
         )
         if old is not None:
-            for new, buf in zip(self._buffers, old):
-                new[: self.n] = buf[: self.n]
+            n = self.n
+            for new, buf in zip(self._buffers[:2], old[:2]):
+                new[:, :n] = buf[:, :n]
+            for new, buf in zip(self._buffers[2:], old[2:]):
+                new[:n] = buf[:n]
         self._bind()
 
     _VIEWS = ("meta", "table", "past", "flags", "ids", "cls", "tsu", "hits", "last_sweep", "x", "Pd",
@@ -710,55 +720,63 @@ class _BatchedBackend:
 
     def _bind(self) -> None:
         n = self.n
-        self.meta, self.table, self.past, self.flags = (buf[:n] for buf in self._buffers)
-        meta, table = self.meta, self.table
-        self.ids = meta[:, _META_ID]
-        self.cls = meta[:, _META_CLS]
-        self.tsu = meta[:, _META_TSU]
-        self.hits = meta[:, _META_HITS]
-        self.last_sweep = meta[:, _META_LAST]
-        self.x = table[:, _T_X]
-        self.Pd = table[:, _T_PD]
-        self.Pxv = table[:, _T_PXV]
-        self.Pvx = table[:, _T_PVX]
-        self.Pvv = table[:, _T_PVV]
-        self.score_sum = table[:, _T_SCORE]
-        self.last_box = table[:, _T_BOX]
+        meta, table, past, flags = self._buffers
+        self.meta, self.table, self.past, self.flags = meta[:, :n], table[:, :n], past[:n], flags[:n]
+        self.ids, self.cls, self.tsu, self.hits, self.last_sweep = self.meta
+        table = self.table
+        self.x = table[_T_X]
+        self.Pd = table[_T_PD]
+        self.Pxv = table[_T_PXV]
+        self.Pvx = table[_T_PVX]
+        self.Pvv = table[_T_PVV]
+        self.score_sum = table[_T_SCORE]
+        self.last_box = table[_T_BOX]
+
+    def _compact(self, keep_from: int, keep: np.ndarray) -> None:
+        """Drop the tracks from `keep_from` on where `keep` (n - keep_from,) is False."""
+        n = keep_from + int(np.count_nonzero(keep))
+        meta, table, past, flags = self._buffers
+        for buf in (meta, table):
+            buf[:, keep_from:n] = buf[:, keep_from : self.n][:, keep]
+        for buf in (past, flags):
+            buf[keep_from:n] = buf[keep_from : self.n][keep]
+        self.n = n
+        self._bind()
 
     def _predict(self) -> None:
         # F x and F P F^T written out on the non-zero entries: F only adds velocity rows/columns onto
         # position ones (rows first, then columns, as F P then (F P) F^T), and the dense products only
         # add exact zeros besides, so this equals filterpy's dot products.
         x, Pd, Pxv, Pvx, Pvv = self.x, self.Pd, self.Pxv, self.Pvx, self.Pvv
-        x[:, :3] += x[:, 7:]
-        pos = Pd[:, :3]
+        x[:3] += x[7:]
+        pos = Pd[:3]
         pos += Pvx  # rows: P[pos, :] += P[vel, :]
         Pxv += Pvv
         pos += Pxv  # columns: P[:, pos] += P[:, vel]
         Pvx += Pvv
         Pd += 1.0  # Q
         Pvv += 0.01
-        # theta has no velocity in F, so the prediction leaves it as wrapped by the last update:
+        # yaw has no velocity in F, so the prediction leaves it as wrapped by the last update:
         # AB3DMOT's wrap after predict is the identity here.
         self.tsu += 1
 
     def _update(self, rows: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Kalman update of tracks `rows` (k,) with observations z (k, 7) in state order (filterpy's
-        equations on the non-zero entries of P); returns the updated filter columns (k, 26).
+        """Kalman update of tracks `rows` (k,) with observed boxes z (7, k) (box order, overwritten);
+        returns the updated boxes (7, k).
 
-        With H = [I7 | 0] and a diagonal S, the gain K has one entry per observed row (K_d) and one per
-        velocity row (K_v); every entry of I - K H, (I - K H) P, their product with (I - K H)^T and
-        K K^T is a sum of at most two non-zero products, so the order of the dense products does not
-        matter, and K = P H^T inv(S) takes the reciprocal of S as filterpy does: the states and
-        covariances come out bit-identical to filterpy's (which keeps exact IoU ties breaking alike).
+        filterpy's equations on the non-zero entries of P: with H = [I7 | 0] and a diagonal S, the
+        gain K has one entry per observed row (K_d) and one per velocity row (K_v); every entry of
+        I - K H, (I - K H) P, their product with (I - K H)^T and K K^T is a sum of at most two
+        non-zero products, so the order of the dense products does not matter, and K = P H^T inv(S)
+        takes the reciprocal of S as filterpy does: the states and covariances come out
+        bit-identical to filterpy's (which keeps exact IoU ties breaking alike).
         """
-        f = self.table[rows, :_T_FILTER]
-        x = f[:, _T_X]
-        Pd, Pxv, Pvx, Pvv = f[:, _T_PD], f[:, _T_PXV], f[:, _T_PVX], f[:, _T_PVV]
-        # orientation_correction, less the wrap of the prediction: theta is kept in [-pi, pi) by
+        f = self.table[:_T_FILTER, rows]
+        x, Pd, Pxv, Pvx, Pvv = f[_T_X], f[_T_PD], f[_T_PXV], f[_T_PVX], f[_T_PVV]
+        # orientation_correction, less the wrap of the prediction: yaw is kept in [-pi, pi) by
         # births and updates, and the prediction does not move it.
-        pred = x[:, 3]
-        obs = wrap_angle(z[:, 3])
+        pred = x[6]
+        obs = wrap_angle(z[6])
         diff = np.abs(obs - pred)
         flip = (diff > np.pi / 2) & (diff < 3 * np.pi / 2)
         if flip.any():
@@ -766,62 +784,65 @@ class _BatchedBackend:
         seam = np.abs(obs - pred) >= 3 * np.pi / 2
         if seam.any():
             pred = np.where(seam, pred + np.where(obs > 0, 2 * np.pi, -2 * np.pi), pred)
-        x[:, 3] = pred
-        z[:, 3] = obs
-        y = z - x[:, :DIM_Z]
+        x[6] = pred
+        z[6] = obs
+        y = z - x[:7]
         S = Pd + 1.0  # H P H^T + R, diagonal
         SI = 1.0 / S  # filterpy multiplies by inv(S), exactly 1 / S for a diagonal S
         Kd = Pd * SI
-        Kv = Pvx * SI[:, :3]
-        x[:, :DIM_Z] += Kd * y
-        x[:, DIM_Z:] += Kv * y[:, :3]
+        Kv = Pvx * SI[:3]
+        x[:7] += Kd * y
+        x[7:] += Kv * y[:3]
         A = 1.0 - Kd  # diagonal of I - K H on the observed rows; -Kv below it
         nKv = -Kv
         Mxx = A * Pd  # (I - K H) P
-        Mxv = A[:, :3] * Pxv
-        Mvx = nKv * Pd[:, :3] + Pvx
+        Mxv = A[:3] * Pxv
+        Mvx = nKv * Pd[:3] + Pvx
         Mvv = nKv * Pxv + Pvv
         # Joseph form with R = I, as filterpy computes it: (I - K H) P (I - K H)^T + K K^T.
-        Kx = Kd[:, :3]
+        Kx = Kd[:3]
         Pvv[:] = (Mvx * nKv + Mvv) + Kv * Kv
-        Pvx[:] = Mvx * A[:, :3] + Kv * Kx
-        Pxv[:] = (Mxx[:, :3] * nKv + Mxv) + Kx * Kv
+        Pvx[:] = Mvx * A[:3] + Kv * Kx
+        Pxv[:] = (Mxx[:3] * nKv + Mxv) + Kx * Kv
         Pd[:] = Mxx * A + Kd * Kd
-        x[:, 3] = wrap_angle(x[:, 3])
-        self.table[rows, :_T_FILTER] = f
-        return x
+        x[6] = wrap_angle(x[6])
+        self.table[:_T_FILTER, rows] = f
+        return x[:7]
 
     def step(self, boxes, class_ids, scores, sweep, timestamp):
         cfg = self.config
         col = sweep % cfg.history
-        if self.ids.size:
+        if self.n:
             self._predict()
             self.flags[:, col] = 0
             self.past[:, col] = 0.0  # so that `past` is 0 wherever `flags` is not valid
 
         m = boxes.shape[0]
         matched_det = matched_trk = np.zeros(0, dtype=np.int64)
-        if self.ids.size and m:
-            predicted = self.x[:, STATE_TO_BOX]
-            di, ti = _overlapping_pairs(boxes, predicted, class_ids, self.cls, ordered=False)
+        if self.n and m:
+            predicted = self.x[:7]  # (7, n), box order
+            di, ti = _overlapping_pairs(boxes, predicted.T, class_ids, self.cls, ordered=False)
             if di.size:
-                iou = _pair_iou_3d(boxes[di], predicted[ti])
+                pairs = np.empty((7, 2, di.size))
+                pairs[:, 0] = boxes[di].T
+                pairs[:, 1] = predicted[:, ti]
+                iou = _stacked_iou_3d(pairs)
                 matched_det, matched_trk = greedy_match(iou, di, ti, cfg.iou_threshold)
 
         fills = None
         if matched_trk.size:
-            # Rows in id order, so that the gap fills come out sorted.
+            # Tracks in id order, so that the gap fills come out sorted.
             order = np.argsort(matched_trk)
             rows, matched_det = matched_trk[order], matched_det[order]
-            new_box = self._update(rows, boxes[matched_det[:, None], BOX_TO_STATE])[:, STATE_TO_BOX]
+            new_box = self._update(rows, boxes[matched_det].T)
             self.tsu[rows] = 0
             self.hits[rows] += 1
             self.score_sum[rows] += scores[matched_det]
             if cfg.max_gap:
                 fills = self._fill_gaps(rows, new_box, sweep)
             self.last_sweep[rows] = sweep
-            self.last_box[rows] = new_box
-            self.past[rows, col] = new_box
+            self.last_box[:, rows] = new_box
+            self.past[rows, col] = new_box.T
             self.flags[rows, col] = _VALID
 
         if m > matched_det.size:
@@ -829,35 +850,31 @@ class _BatchedBackend:
             free[matched_det] = False
             self._birth(np.nonzero(free)[0], boxes, class_ids, scores, sweep, col)
 
-        out = np.nonzero(self.tsu == 0)[0]  # rows are in id order already
-        x = self.x[out]
+        out = np.nonzero(self.tsu == 0)[0]  # updated or born now; in id order already
         hits = self.hits[out]
+        velocities = np.empty((out.size, 3))
+        np.multiply(self.x[7:, out].T, cfg.sweep_hz, out=velocities)
         output = SweepTracks(
             sweep,
             timestamp,
             self.ids[out],
-            x[:, STATE_TO_BOX],
+            self.past[out, col],  # this sweep's boxes, row-major
             self.cls[out].astype(np.int16),
             self.score_sum[out] / hits,
-            x[:, 7:] * cfg.sweep_hz,
+            velocities,
             hits,
             np.zeros(out.size, dtype=bool),
         )
         dead = self.tsu >= cfg.max_age
         if dead.any():
-            # Rows before the first dead one stay put; short-lived tracks (false positives) are the
-            # newest rows, so the compaction usually moves only a few.
+            # Tracks before the first dead one stay put; short-lived tracks (false positives) are
+            # the newest, so the compaction usually moves only a few.
             first = int(np.argmax(dead))
-            keep = ~dead[first:]
-            n = first + int(keep.sum())
-            for buf in self._buffers:
-                buf[first:n] = buf[first : self.n][keep]
-            self.n = n
-            self._bind()
+            self._compact(first, ~dead[first:])
         return output, fills
 
     def _fill_gaps(self, rows: np.ndarray, new_box: np.ndarray, sweep: int) -> "_GapFills | None":
-        """Interpolate the missed sweeps of tracks `rows` (k,), just updated to `new_box` (k, 7), into
+        """Interpolate the missed sweeps of tracks `rows` (k,), just updated to `new_box` (7, k), into
         their history; returns the fills as flat rows."""
         cfg = self.config
         gap = sweep - self.last_sweep[rows] - 1
@@ -869,8 +886,8 @@ class _BatchedBackend:
             # Every gap is one sweep (the usual case): one fill per track, at the previous sweep, and
             # the rows are in id order already.
             r = rows[sel]
-            start = self.last_box[r]
-            end = new_box[sel]
+            start = self.last_box[:, r].T
+            end = new_box[:, sel].T
             filled = interpolate_boxes(start, end, 0.5)
             if cfg.history > 1:
                 col = (sweep - 1) % cfg.history
@@ -891,8 +908,8 @@ class _BatchedBackend:
         k = np.arange(entry.size) - np.repeat(np.cumsum(g) - g, g) + 1
         steps = gap[entry] + 1
         r = rows[entry]
-        start = self.last_box[r]
-        end = new_box[entry]
+        start = self.last_box[:, r].T
+        end = new_box[:, entry].T
         filled = interpolate_boxes(start, end, k / steps)
         fill_sweep = sweep - steps + k
         in_window = sweep - fill_sweep < cfg.history
@@ -916,19 +933,20 @@ class _BatchedBackend:
     def _birth(self, dets, boxes, class_ids, scores, sweep, col) -> None:
         b = dets.size
         n = self.n
-        if n + b > self._buffers[0].shape[0]:
+        if n + b > self._buffers[0].shape[1]:
             self._allocate(max(2 * (n + b), 64))
-        meta, table, past, flags = (buf[n : n + b] for buf in self._buffers)
+        meta, table = (buf[:, n : n + b] for buf in self._buffers[:2])
+        past, flags = (buf[n : n + b] for buf in self._buffers[2:])
         box = boxes[dets]
         box[:, 6] = wrap_angle(box[:, 6])
-        meta[:, _META_ID] = self.next_id + np.arange(b)
-        meta[:, _META_CLS] = class_ids[dets]
-        meta[:, _META_TSU:] = (0, 1, sweep)  # time since update, hits, last sweep
-        table[:, :DIM_Z] = box[:, BOX_TO_STATE]
-        table[:, DIM_Z:DIM_X] = 0.0
-        table[:, DIM_X:_T_FILTER] = _P0_PACKED
-        table[:, _T_SCORE] = scores[dets]
-        table[:, _T_BOX] = box
+        meta[_M_ID] = np.arange(self.next_id, self.next_id + b)
+        meta[_M_CLS] = class_ids[dets]
+        meta[_M_TSU : _M_HITS + 1] = _BIRTH_META
+        meta[_M_LAST] = sweep
+        table[:_T_FILTER] = _BIRTH_FILTER
+        table[:7] = box.T
+        table[_T_SCORE] = scores[dets]
+        table[_T_BOX] = box.T
         past[:] = 0.0
         past[:, col] = box
         flags[:] = 0
@@ -951,22 +969,21 @@ class _BatchedBackend:
         return self.ids.copy()
 
     def dense_P(self) -> np.ndarray:
-        """(n, 10, 10) covariances from the packed entries."""
+        """(n, 10, 10) covariances, state order, from the packed entries."""
         P = np.zeros((self.n, DIM_X, DIM_X))
-        P[:, _DIAG[:7], _DIAG[:7]] = self.Pd
-        P[:, _POS, _VEL] = self.Pxv
-        P[:, _VEL, _POS] = self.Pvx
-        P[:, _VEL, _VEL] = self.Pvv
+        P[:, _DIAG[:7], _DIAG[:7]] = self.Pd[BOX_TO_STATE].T
+        P[:, _POS, _VEL] = self.Pxv.T
+        P[:, _VEL, _POS] = self.Pvx.T
+        P[:, _VEL, _VEL] = self.Pvv.T
         return P
 
     def state(self) -> TrackerState:
         return TrackerState(
-            self.ids.copy(), self.cls.astype(np.int16), self.x.copy(), self.dense_P(), self.tsu.copy(),
-            self.hits.copy(), self.score_sum.copy(),
+            self.ids.copy(), self.cls.astype(np.int16), self.table[_STATE_ROWS].T.copy(), self.dense_P(),
+            self.tsu.copy(), self.hits.copy(), self.score_sum.copy(),
         )
 
 
-# ---------------------------------------------------------------------------------------------------
 
 
 class Tracker:
