@@ -14,9 +14,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from v4c_env.perception.config import PRESETS, DetectorModel, PerceptionConfig
-from v4c_env.perception.detector import detect_scene, detection_probability, oracle_detections
-from v4c_env.perception.ensemble import ensemble
+from v4c_env.perception.config import CLUTTER_CLASS_PROB, PRESETS, DetectorModel, PerceptionConfig
+from v4c_env.perception.detector import (
+    _CLUTTER_CLASS_CDF,
+    _CROWD_RADIUS_M,
+    _Geometry,
+    detect_scene,
+    detection_probability,
+    oracle_detections,
+)
+from v4c_env.perception.ensemble import ensemble, ensemble_sweeps
 from v4c_env.scene import Scene, SceneMap
 from v4c_env.taxonomy import CATEGORY_TO_ID, NUM_CLASSES
 
@@ -514,3 +521,64 @@ def test_ensemble_equals_the_plain_greedy_loop(seed, n, radius):
     np.testing.assert_array_equal(got_cls, want_cls)
     np.testing.assert_array_equal(got_scores, want_scores)
     np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(0, 300), st.integers(1, 6))
+def test_ensemble_sweeps_equals_one_call_per_sweep(seed, n, num_sweeps):
+    """The scene-wide ensembling gives, bit for bit, what one `ensemble` call per sweep gives."""
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-5, 5, (n, 2))
+    centres[n // 2 :] = centres[: n - n // 2] + rng.normal(0, 0.4, (n - n // 2, 2))
+    boxes = np.column_stack([centres, rng.normal(0, 1, n), rng.uniform(0.5, 5, (n, 3)), rng.uniform(-np.pi, np.pi, n)])
+    classes = rng.integers(0, 3, n).astype(np.int16)
+    scores = np.round(rng.random(n), 1)  # ties, broken by the input order within a sweep
+    gt = rng.integers(-1, 50, n)
+    sweep = rng.integers(0, num_sweeps, n)
+    got = ensemble_sweeps(boxes, classes, scores, 1.0, gt, sweep, num_sweeps)
+    assert len(got) == num_sweeps
+    for t, merged in enumerate(got):
+        rows = np.flatnonzero(sweep == t)
+        want = ensemble(boxes[rows], classes[rows], scores[rows], 1.0, gt[rows])
+        for a, b in zip(merged, want):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+
+
+def test_ensemble_sweeps_rejects_bad_sweeps():
+    good = np.zeros((2, 7))
+    good[:, 3:6] = 1
+    args = (good, np.array([0, 0]), np.array([0.5, 0.4]), 1.0, None)
+    with pytest.raises(ValueError, match="sweep"):
+        ensemble_sweeps(*args, np.array([0, 3]), 3)
+    with pytest.raises(ValueError, match="sweep"):
+        ensemble_sweeps(*args, np.array([0]), 3)
+
+
+def test_crowd_neighbours_count_same_sweep_objects_within_radius():
+    rng = np.random.default_rng(2)
+    scene = make_scene(rng.uniform(-4, 4, (40, 2)), num_sweeps=6, moving=True)
+    scene.valid[2, ::3] = False
+    scene.valid[4] = False
+    scene.valid[5, 1:] = False  # a sweep with a single object
+    got = _Geometry(scene).neighbours
+    want = np.zeros(scene.valid.shape)
+    for t in range(scene.num_sweeps):
+        idx = np.flatnonzero(scene.valid[t])
+        xy = scene.boxes[t, idx, :2]
+        d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+        want[t, idx] = (d <= _CROWD_RADIUS_M).sum(axis=1) - 1
+    np.testing.assert_array_equal(got, want)
+    assert want.max() > 0
+
+
+def test_clutter_class_draw_is_generator_choice():
+    """The clutter classes come from one uniform each through `_CLUTTER_CLASS_CDF`: the numbers
+    Generator.choice(p=CLUTTER_CLASS_PROB) gives for the same draws."""
+    for seed in range(20):
+        a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+        for count in (1, 3, 40):
+            want = a.choice(NUM_CLASSES, size=count, p=CLUTTER_CLASS_PROB)
+            got = np.searchsorted(_CLUTTER_CLASS_CDF, b.random(count), side="right")
+            np.testing.assert_array_equal(got, want)
+        assert a.random() == b.random()  # the same numbers were used

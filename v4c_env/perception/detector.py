@@ -32,6 +32,7 @@ same detections.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -48,7 +49,7 @@ from v4c_env.perception.config import (
     PerceptionConfig,
 )
 from v4c_env.perception.detections import Detections
-from v4c_env.perception.ensemble import ensemble
+from v4c_env.perception.ensemble import ensemble_sweeps
 from v4c_env.scene import Scene, wrap_angle
 from v4c_env.taxonomy import NUM_CLASSES
 
@@ -60,6 +61,9 @@ _CLUTTER_MIN_RANGE_M = 3.0
 _CROWD_RADIUS_M = 1.5
 # Ghosts keep their object's class with this probability, else take a confusable class.
 _GHOST_SAME_CLASS_PROB = 0.7
+# Inverse CDF of the clutter classes, as Generator.choice(p=CLUTTER_CLASS_PROB) builds it.
+_CLUTTER_CLASS_CDF = CLUTTER_CLASS_PROB.cumsum()
+_CLUTTER_CLASS_CDF /= _CLUTTER_CLASS_CDF[-1]
 
 
 def validate_scene(scene: Scene) -> None:
@@ -157,18 +161,41 @@ def detect_scene(
 
     geometry = _Geometry(scene)
     shared = shared_errors(scene, config, rng)
-    per_model = [simulate_model(scene, config, model, rng, shared, geometry) for model in config.models]
+    raw = [simulate_model(scene, config, model, rng, shared, geometry) for model in config.models]
 
-    out = []
-    for t in range(scene.num_sweeps):
-        parts = [m[t] for m in per_model]
-        boxes = np.concatenate([p[0] for p in parts])
-        classes = np.concatenate([p[1] for p in parts])
-        scores = np.concatenate([p[2] for p in parts])
-        gt = np.concatenate([p[3] for p in parts])
-        merged = ensemble(boxes, classes, scores, config.ensemble_radius_m, gt)
-        out.append(Detections(int(scene.timestamps_ns[t]), *merged))
-    return out
+    # Within a sweep, the concatenation keeps the models in turn, each in its output order: the
+    # input order that the ensembling's ties depend on.
+    merged = ensemble_sweeps(
+        np.concatenate([r.boxes for r in raw]),
+        np.concatenate([r.class_ids for r in raw]),
+        np.concatenate([r.scores for r in raw]),
+        config.ensemble_radius_m,
+        np.concatenate([r.gt_index for r in raw]),
+        np.concatenate([r.sweep for r in raw]),
+        scene.num_sweeps,
+    )
+    return [Detections(int(scene.timestamps_ns[t]), *merged[t]) for t in range(scene.num_sweeps)]
+
+
+class RawDetections(NamedTuple):
+    """One simulated detector's boxes of all sweeps of a scene, before ensembling.
+
+    The rows of one sweep are in the model's output order (true detections by track, then ghosts
+    by track, then clutter by age), but the rows are not sorted by sweep.
+
+    Attributes:
+        sweep: (K,) int, the sweep of each box.
+        boxes: (K, 7) float64, city frame.
+        class_ids: (K,) int16.
+        scores: (K,) float64.
+        gt_index: (K,) int32, the Scene track a box comes from, -1 for clutter.
+    """
+
+    sweep: np.ndarray
+    boxes: np.ndarray
+    class_ids: np.ndarray
+    scores: np.ndarray
+    gt_index: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -222,12 +249,13 @@ class _Geometry:
         self.range = np.where(scene.valid, np.linalg.norm(rel[..., :2], axis=-1), 0.0)
         self.points = np.where(scene.valid, scene.visibility, 0).astype(np.float64)
         self.neighbours = np.zeros(scene.valid.shape)
-        for t in range(scene.num_sweeps):
-            idx = np.flatnonzero(scene.valid[t])
-            if len(idx) > 1:
-                xy = scene.boxes[t, idx, :2]
-                counts = cKDTree(xy).query_ball_point(xy, r=_CROWD_RADIUS_M, return_length=True)
-                self.neighbours[t, idx] = counts - 1
+        t, n = np.nonzero(scene.valid)
+        if len(t) > 1:
+            # One tree for all sweeps: each sweep on its own plane, farther apart than the radius, so
+            # that only objects of the same sweep count, at their exact 2-D distance.
+            xyz = np.column_stack([scene.boxes[t, n, :2], t * (3.0 * _CROWD_RADIUS_M)])
+            counts = cKDTree(xyz).query_ball_point(xyz, r=_CROWD_RADIUS_M, return_length=True)
+            self.neighbours[t, n] = counts - 1
 
 
 def _ar1(rng: np.random.Generator, shape: tuple, rho: float) -> np.ndarray:
@@ -295,14 +323,11 @@ def simulate_model(
     rng: np.random.Generator,
     shared: SharedErrors,
     geometry: _Geometry | None = None,
-) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-    """One detector's raw output (before ensembling), per sweep.
+) -> RawDetections:
+    """One detector's raw output (before ensembling), all sweeps.
 
     Args:
         shared: the error processes the models share (`shared_errors`).
-
-    Returns:
-        num_sweeps tuples (boxes (K, 7), class_ids (K,) int16, scores (K,), gt_index (K,) int32).
     """
     geometry = geometry or _Geometry(scene)
     T, N = scene.num_sweeps, scene.num_tracks
@@ -386,83 +411,116 @@ def simulate_model(
 
     clutter = _clutter(scene, config, model, rng, fp)
 
-    out = []
-    for t in range(T):
-        idx = np.flatnonzero(detected[t])
-        boxes = np.concatenate([centre[t, idx], size[t, idx], yaw[t, idx, None]], axis=1)
-        g = np.flatnonzero(ghost[t])
-        ghost_boxes = np.concatenate(
-            [
-                centre[t, g] + np.pad(ghost_offset[t, g], ((0, 0), (0, 1))),
-                size[t, g] * ghost_size[t, g],
-                wrap_angle(yaw[t, g] + np.pi * ghost_flip[t, g])[:, None],
-            ],
-            axis=1,
-        )
-        ghost_labels = np.where(ghost_same[t, g], label[t, g], alternative[g])
-        cb, cc, cs = clutter[t]
-        out.append(
-            (
-                np.concatenate([boxes, ghost_boxes, cb]),
-                np.concatenate([label[t, idx], ghost_labels, cc]).astype(np.int16),
-                np.concatenate([score[t, idx], score[t, g] * ghost_scale[t, g], cs]),
-                np.concatenate([idx, g, np.full(len(cs), -1)]).astype(np.int32),
-            )
-        )
-    return out
+    # (sweep, track) of the detections and of the ghosts, sweep-major (np.nonzero's order).
+    td, nd = np.nonzero(detected)
+    tg, ng = np.nonzero(ghost)
+    boxes = np.concatenate([centre[td, nd], size[td, nd], yaw[td, nd, None]], axis=1)
+    ghost_centre = centre[tg, ng]
+    ghost_centre[:, :2] += ghost_offset[tg, ng]
+    ghost_boxes = np.concatenate(
+        [ghost_centre, size[tg, ng] * ghost_size[tg, ng], wrap_angle(yaw[tg, ng] + np.pi * ghost_flip[tg, ng])[:, None]],
+        axis=1,
+    )
+    ghost_labels = np.where(ghost_same[tg, ng], label[tg, ng], alternative[ng])
+    return RawDetections(
+        np.concatenate([td, tg, clutter.sweep]),
+        np.concatenate([boxes, ghost_boxes, clutter.boxes]),
+        np.concatenate([label[td, nd], ghost_labels, clutter.class_ids]).astype(np.int16),
+        np.concatenate([score[td, nd], score[tg, ng] * ghost_scale[tg, ng], clutter.scores]),
+        np.concatenate([nd, ng, clutter.gt_index]).astype(np.int32),
+    )
 
 
 def _clutter(
     scene: Scene, config: PerceptionConfig, model: DetectorModel, rng: np.random.Generator, fp: float
-) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Clutter false positives of one model per sweep: static objects born at a Poisson rate
-    proportional to the grid's area, uniform over it (so most lie at range), living a geometric
-    number of sweeps. Returns per sweep (boxes (K, 7), class_ids (K,), scores (K,))."""
+) -> RawDetections:
+    """Clutter false positives of one model: static objects born at a Poisson rate proportional to
+    the grid's area, uniform over it (so most lie at range), living a geometric number of sweeps,
+    each shown in a sweep of its life with `_CLUTTER_EMISSION_PROB`, with a jittered centre."""
     T = scene.num_sweeps
     rate = config.clutter_per_sweep * fp * (model.range_m / 54.0) ** 2
     death = 1.0 / config.clutter_lifetime_sweeps
-    alive_boxes = np.zeros((0, 7))
-    alive_cls = np.zeros(0, dtype=np.int64)
-    alive_logit = np.zeros(0)
-    out = []
+    # The loop makes the draws, sweep by sweep in a fixed order (the live count sets their sizes);
+    # the arithmetic on them is done once for the scene afterwards.
+    births: list[tuple[int, tuple]] = []
+    alive = np.zeros(0, dtype=np.int64)  # the live objects, by birth order
+    num_born = 0
+    live, shown, jitter, score_noise = [], [], [], []
     for t in range(T):
-        if len(alive_cls):
-            keep = rng.random(len(alive_cls)) >= death
-            alive_boxes, alive_cls, alive_logit = alive_boxes[keep], alive_cls[keep], alive_logit[keep]
-        births = rng.poisson(rate)
-        if births:
-            xy_ego = _clutter_positions(rng, births, model.range_m, config.clutter_range_power)
-            near = np.linalg.norm(xy_ego, axis=1) < _CLUTTER_MIN_RANGE_M
-            xy_ego[near] = np.sign(xy_ego[near] + 1e-9) * _CLUTTER_MIN_RANGE_M
-            cls = rng.choice(NUM_CLASSES, size=births, p=CLUTTER_CLASS_PROB)
-            size = CLASS_MEAN_SIZE_BY_ID[cls] * np.exp(rng.normal(0.0, 0.15, (births, 3)))
-            ego = np.concatenate([xy_ego, (size[:, 2:3] / 2.0) - 0.3], axis=1)
-            xyz = ego @ scene.ego_rotation[t].T + scene.ego_translation[t]
-            yaw = rng.uniform(-np.pi, np.pi, births)
-            new = np.concatenate([xyz, size, yaw[:, None]], axis=1)
-            alive_boxes = np.concatenate([alive_boxes, new])
-            alive_cls = np.concatenate([alive_cls, cls])
-            alive_logit = np.concatenate(
-                [alive_logit, config.clutter_score_logit + 0.7 * rng.standard_normal(births)]
-            )
-        shown = rng.random(len(alive_cls)) < _CLUTTER_EMISSION_PROB
-        jitter = rng.normal(0.0, 0.1, (len(alive_cls), 2))
-        boxes = alive_boxes.copy()
-        boxes[:, :2] += jitter
-        scores = expit(alive_logit + 0.3 * rng.standard_normal(len(alive_cls)) + model.score_bias)
-        out.append((boxes[shown], alive_cls[shown].astype(np.int16), scores[shown]))
-    return out
+        if len(alive):
+            alive = alive[rng.random(len(alive)) >= death]
+        count = rng.poisson(rate)
+        if count:
+            births.append((t, _draw_clutter_births(rng, count)))
+            alive = np.concatenate([alive, np.arange(num_born, num_born + count)])
+            num_born += count
+        live.append(alive)
+        shown.append(rng.random(len(alive)) < _CLUTTER_EMISSION_PROB)
+        jitter.append(rng.normal(0.0, 0.1, (len(alive), 2)))
+        score_noise.append(rng.standard_normal(len(alive)))
+
+    objects, classes, logits = _clutter_objects(scene, config, model, births)
+    shown_rows = np.concatenate(shown)
+    ids = np.concatenate(live)[shown_rows]
+    boxes = objects[ids]
+    boxes[:, :2] += np.concatenate(jitter)[shown_rows]
+    scores = expit(logits[ids] + 0.3 * np.concatenate(score_noise)[shown_rows] + model.score_bias)
+    sweep = np.repeat(np.arange(T), [len(a) for a in live])[shown_rows]
+    return RawDetections(sweep, boxes, classes[ids].astype(np.int16), scores, np.full(len(ids), -1, dtype=np.int32))
 
 
-def _clutter_positions(rng: np.random.Generator, count: int, half_side: float, power: float) -> np.ndarray:
+def _draw_clutter_births(rng: np.random.Generator, count: int) -> tuple[np.ndarray, ...]:
+    """The random numbers of `count` new clutter objects, in their draw order (see `_clutter_objects`)."""
+    return (
+        rng.random(count),  # Chebyshev radius
+        rng.integers(0, 4, count),  # side of the square ring
+        rng.uniform(-1.0, 1.0, count),  # position along the side
+        rng.random(count),  # class: Generator.choice(p=...) draws exactly this uniform per object
+        rng.normal(0.0, 0.15, (count, 3)),  # log size factors
+        rng.uniform(-np.pi, np.pi, count),  # yaw
+        rng.standard_normal(count),  # score logit
+    )
+
+
+def _clutter_objects(
+    scene: Scene, config: PerceptionConfig, model: DetectorModel, births: list[tuple[int, tuple]]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boxes (B, 7, city frame), class ids (B,) and score logits (B,) of the clutter born in
+    `births`: (sweep, `_draw_clutter_births` draws) in birth order."""
+    if not births:
+        return np.zeros((0, 7)), np.zeros(0, dtype=np.int64), np.zeros(0)
+    radius, side, along, class_u, log_size, yaw, logit_noise = (
+        np.concatenate(column) for column in zip(*(draws for _, draws in births))
+    )
+    xy_ego = _clutter_positions(radius, side, along, model.range_m, config.clutter_range_power)
+    near = np.linalg.norm(xy_ego, axis=1) < _CLUTTER_MIN_RANGE_M
+    xy_ego[near] = np.sign(xy_ego[near] + 1e-9) * _CLUTTER_MIN_RANGE_M
+    cls = np.searchsorted(_CLUTTER_CLASS_CDF, class_u, side="right")
+    size = CLASS_MEAN_SIZE_BY_ID[cls] * np.exp(log_size)
+    ego = np.concatenate([xy_ego, (size[:, 2:3] / 2.0) - 0.3], axis=1)
+    # Into the city frame with one product per sweep: BLAS's rounding depends on the shapes of the
+    # product, and these keep the calibrated numbers.
+    xyz = np.empty_like(ego)
+    start = 0
+    for t, draws in births:
+        rows = slice(start, start + len(draws[0]))
+        xyz[rows] = ego[rows] @ scene.ego_rotation[t].T + scene.ego_translation[t]
+        start = rows.stop
+    boxes = np.concatenate([xyz, size, yaw[:, None]], axis=1)
+    return boxes, cls, config.clutter_score_logit + 0.7 * logit_noise
+
+
+def _clutter_positions(
+    radius: np.ndarray, side: np.ndarray, along: np.ndarray, half_side: float, power: float
+) -> np.ndarray:
     """(count, 2) ego-frame positions in the square grid, with density proportional to
-    (max(|x|, |y|) / half_side) ** power (0: uniform over the area)."""
+    (max(|x|, |y|) / half_side) ** power (0: uniform over the area), from uniforms `radius` in
+    [0, 1), `along` in [-1, 1) and the integer `side` in 0..3."""
     # The Chebyshev radius u (in half-sides) of a point uniform over the square has density 2u on
     # [0, 1]; weighting by u ** power makes it proportional to u ** (power + 1), whose inverse CDF is
     # V ** (1 / (power + 2)). Given u, the point is uniform on the square ring of that radius.
-    u = rng.random(count) ** (1.0 / (power + 2.0))
-    side = rng.integers(0, 4, count)
-    along = rng.uniform(-1.0, 1.0, count) * u
+    u = radius ** (1.0 / (power + 2.0))
+    along = along * u
     ring = np.where(side % 2 == 0, u, -u)
     x = np.where(side < 2, ring, along)
     y = np.where(side < 2, along, ring)

@@ -39,9 +39,38 @@ def ensemble(
     Raises:
         ValueError: on mismatched shapes, non-finite values or a non-positive radius.
     """
+    n = len(np.asarray(scores))
+    return ensemble_sweeps(boxes, class_ids, scores, radius_m, gt_index, np.zeros(n, dtype=np.int64), 1)[0]
+
+
+def ensemble_sweeps(
+    boxes: np.ndarray,
+    class_ids: np.ndarray,
+    scores: np.ndarray,
+    radius_m: float,
+    gt_index: np.ndarray | None,
+    sweep: np.ndarray,
+    num_sweeps: int,
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """`ensemble` of every sweep of a scene in one pass: the same result as one call per sweep.
+
+    Args:
+        boxes, class_ids, scores, radius_m, gt_index: as for `ensemble`, the boxes of all sweeps.
+        sweep: (N,) int in [0, num_sweeps), the sweep of each box; only boxes of one sweep merge.
+            Equal scores within a sweep keep the input order, as in `ensemble`.
+        num_sweeps: how many sweeps to return (sweeps without a box give empty arrays).
+
+    Returns:
+        num_sweeps tuples as `ensemble` returns them.
+
+    Raises:
+        ValueError: on mismatched shapes, non-finite values, a non-positive radius or a sweep
+            outside [0, num_sweeps).
+    """
     boxes = np.asarray(boxes, dtype=np.float64)
     class_ids = np.asarray(class_ids)
     scores = np.asarray(scores, dtype=np.float64)
+    sweep = np.asarray(sweep)
     n = len(scores)
     if boxes.shape != (n, 7) or class_ids.shape != (n,):
         raise ValueError(
@@ -53,6 +82,10 @@ def ensemble(
     gt_index = np.asarray(gt_index)
     if gt_index.shape != (n,):
         raise ValueError(f"ensemble: gt_index has shape {gt_index.shape}, expected ({n},)")
+    if sweep.shape != (n,):
+        raise ValueError(f"ensemble: sweep has shape {sweep.shape}, expected ({n},)")
+    if n and (sweep.min() < 0 or sweep.max() >= num_sweeps):
+        raise ValueError(f"ensemble: sweep indices must lie in [0, {num_sweeps})")
     if not np.isfinite(boxes).all():
         raise ValueError("ensemble: boxes contain NaN or infinity")
     if not np.isfinite(scores).all():
@@ -60,33 +93,23 @@ def ensemble(
     if not (np.isfinite(radius_m) and radius_m > 0):
         raise ValueError(f"ensemble: radius_m must be > 0, got {radius_m!r}")
 
-    if n == 0:
-        return np.zeros((0, 7)), np.zeros(0, dtype=np.int16), np.zeros(0), np.zeros(0, dtype=np.int32)
-
-    # Rank by class, then decreasing score (stable: equal scores keep the input order).
-    order = np.lexsort((np.arange(n), -scores, class_ids))
+    # Rank by sweep, class, then decreasing score (stable: equal scores keep the input order).
+    # Within a sweep this is the rank order of a single-sweep call, so every sum below adds the
+    # same numbers in the same order as one call per sweep would.
+    order = np.lexsort((np.arange(n), -scores, class_ids, sweep))
     ranked_xy = boxes[order, :2]
-    ranked_cls = class_ids[order]
-    # Same-class pairs closer than the radius (strictly), as (earlier, later) ranks.
-    spread = np.abs(ranked_xy).max() + 4 * radius_m + 1.0
-    keyed = ranked_xy + (ranked_cls[:, None].astype(np.float64) * 3.0 * spread) * np.array([1.0, 0.0])
-    pairs = cKDTree(keyed).query_pairs(r=radius_m, p=2.0, output_type="ndarray")
-    if len(pairs):
-        pairs = np.sort(pairs, axis=1)
-        d = np.linalg.norm(ranked_xy[pairs[:, 0]] - ranked_xy[pairs[:, 1]], axis=1)
-        pairs = pairs[(d < radius_m) & (ranked_cls[pairs[:, 0]] == ranked_cls[pairs[:, 1]])]
-    earlier, later = (pairs[:, 0], pairs[:, 1]) if len(pairs) else (np.zeros(0, int), np.zeros(0, int))
+    earlier, later = _close_pairs(ranked_xy, sweep[order], class_ids[order], radius_m)
 
     # The greedy pass in rounds: a box is a reference when no earlier box within the radius is one
     # (such a reference would have merged it); it is merged away when one is. Every round settles
-    # at least the earliest unsettled box, usually all but a few.
+    # at least the earliest unsettled box of each (sweep, class), usually all but a few.
     REF, MERGED, OPEN = 1, 0, -1
     state = np.full(n, OPEN)
     while (state == OPEN).any():
         blocked = np.zeros(n, dtype=bool)
-        np.logical_or.at(blocked, later, state[earlier] == OPEN)
+        blocked[later[state[earlier] == OPEN]] = True
         merged_by_ref = np.zeros(n, dtype=bool)
-        np.logical_or.at(merged_by_ref, later, state[earlier] == REF)
+        merged_by_ref[later[state[earlier] == REF]] = True
         open_now = state == OPEN
         state[open_now & merged_by_ref] = MERGED
         state[open_now & ~merged_by_ref & ~blocked] = REF
@@ -109,11 +132,35 @@ def ensemble(
     degenerate = (np.abs(sin[refs]) < 1e-12 * total[refs]) & (np.abs(cos[refs]) < 1e-12 * total[refs])
     out[degenerate, 6] = boxes[order[refs[degenerate]], 6]
 
+    # Per sweep by decreasing score, ties in rank order; then cut into sweeps.
     ref_rows = order[refs]
-    final = np.lexsort((np.arange(len(refs)), -scores[ref_rows]))
-    return (
+    final = np.lexsort((np.arange(len(refs)), -scores[ref_rows], sweep[ref_rows]))
+    ref_rows = ref_rows[final]
+    columns = (
         out[final],
-        class_ids[ref_rows][final].astype(np.int16),
-        scores[ref_rows][final].astype(np.float64),
-        gt_index[ref_rows][final].astype(np.int32),
+        class_ids[ref_rows].astype(np.int16),
+        scores[ref_rows],
+        gt_index[ref_rows].astype(np.int32),
     )
+    bounds = np.cumsum(np.bincount(sweep[ref_rows], minlength=num_sweeps))[:-1]
+    return list(zip(*(np.split(c, bounds) for c in columns)))
+
+
+def _close_pairs(
+    ranked_xy: np.ndarray, ranked_sweep: np.ndarray, ranked_cls: np.ndarray, radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(earlier, later) ranks of the pairs of boxes of one sweep and class whose 2-D centres are
+    closer than `radius_m` (strictly). The boxes are ranked, so that (sweep, class) runs are contiguous."""
+    n = len(ranked_xy)
+    if n < 2:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    # Number the (sweep, class) runs and lift each onto its own plane, farther apart than the
+    # radius: one tree finds the pairs of all groups, and within a group the distance is the 2-D
+    # one exactly (the third coordinates are equal).
+    new_group = np.r_[True, (ranked_sweep[1:] != ranked_sweep[:-1]) | (ranked_cls[1:] != ranked_cls[:-1])]
+    plane = (np.cumsum(new_group) - 1) * (3.0 * radius_m)
+    pairs = cKDTree(np.column_stack([ranked_xy, plane])).query_pairs(r=radius_m, p=2.0, output_type="ndarray")
+    # Pairs come as (i, j) with i < j; the tree keeps distances <= r, the merge wants < r.
+    d = np.linalg.norm(ranked_xy[pairs[:, 0]] - ranked_xy[pairs[:, 1]], axis=1)
+    pairs = pairs[d < radius_m]
+    return pairs[:, 0], pairs[:, 1]
