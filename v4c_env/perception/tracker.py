@@ -289,26 +289,17 @@ def greedy_match(
         threshold: the minimum IoU of a match.
 
     Returns:
-        (matched_det, matched_trk): (k,) int64 each, in the order taken.
+        (matched_det, matched_trk): (k,) int64 each, in no particular order.
     """
     keep = iou >= threshold
     if not keep.all():
         iou, det_index, trk_index = iou[keep], det_index[keep], trk_index[keep]
-    order = np.lexsort((trk_index, det_index, -iou))
-    det_index, trk_index = det_index[order], trk_index[order]
     if det_index.size == 0:
         return det_index, trk_index
     if det_index.size <= _GREEDY_LOOP:
-        # Few pairs (a tracker sweep): the sequential greedy in Python beats the numpy rounds.
-        dets, trks = det_index.tolist(), trk_index.tolist()
-        taken_d = [False] * (max(dets) + 1)
-        taken_t = [False] * (max(trks) + 1)
-        take = []
-        for i, d, t in zip(range(len(dets)), dets, trks):
-            if not (taken_d[d] or taken_t[t]):
-                taken_d[d] = taken_t[t] = True
-                take.append(i)
-        return det_index[take], trk_index[take]
+        return _greedy_few(iou, det_index, trk_index)
+    order = np.lexsort((trk_index, det_index, -iou))
+    det_index, trk_index = det_index[order], trk_index[order]
     # Rounds of simultaneous picks: a pair that comes first (in greedy order) among the remaining
     # pairs of its detection and among those of its track is one the sequential greedy takes too;
     # take all of them, drop the pairs they block, repeat. Most sweeps need one or two rounds.
@@ -344,6 +335,30 @@ def greedy_match(
 
 _GREEDY_ROUNDS = 8
 _GREEDY_LOOP = 256
+
+
+def _greedy_few(iou: np.ndarray, det_index: np.ndarray, trk_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """greedy_match on few pairs, all above the threshold (a tracker sweep): a sequential loop in
+    Python, which beats the numpy rounds there, over the contested pairs only.
+
+    A pair alone on its detection and on its track is taken wherever it comes in the greedy order
+    and blocks no other pair; most of a sweep's pairs are such (an object and its track), so only
+    the few others need the order.
+    """
+    alone = (np.bincount(det_index)[det_index] == 1) & (np.bincount(trk_index)[trk_index] == 1)
+    if alone.all():
+        return det_index, trk_index
+    contested = ~alone
+    det, trk = det_index[contested], trk_index[contested]
+    order = np.lexsort((trk, det, -iou[contested]))
+    taken_d, taken_t = set(), set()
+    take = []
+    for i, d, t in zip(order.tolist(), det[order].tolist(), trk[order].tolist()):
+        if d not in taken_d and t not in taken_t:
+            taken_d.add(d)
+            taken_t.add(t)
+            take.append(i)
+    return np.concatenate([det_index[alone], det[take]]), np.concatenate([trk_index[alone], trk[take]])
 
 
 def _first_occurrence(values: np.ndarray, size: int) -> np.ndarray:
@@ -733,7 +748,8 @@ class _BatchedBackend:
         self.last_box = table[_T_BOX]
 
     def _compact(self, keep_from: int, keep: np.ndarray) -> None:
-        """Drop the tracks from `keep_from` on where `keep` (n - keep_from,) is False."""
+        """Drop the tracks from `keep_from` on where `keep` (n - keep_from,) is False; the views are
+        stale until `_bind`."""
         n = keep_from + int(np.count_nonzero(keep))
         meta, table, past, flags = self._buffers
         for buf in (meta, table):
@@ -741,7 +757,6 @@ class _BatchedBackend:
         for buf in (past, flags):
             buf[keep_from:n] = buf[keep_from : self.n][keep]
         self.n = n
-        self._bind()
 
     def _predict(self) -> None:
         # F x and F P F^T written out on the non-zero entries: F only adds velocity rows/columns onto
@@ -845,10 +860,21 @@ class _BatchedBackend:
             self.past[rows, col] = new_box.T
             self.flags[rows, col] = _VALID
 
+        # Deaths, then births (which append), then one rebinding of the views.
+        dead = self.tsu >= cfg.max_age
+        resized = dead.any()
+        if resized:
+            # Tracks before the first dead one stay put; short-lived tracks (false positives) are
+            # the newest, so the compaction usually moves only a few.
+            first = int(np.argmax(dead))
+            self._compact(first, ~dead[first:])
         if m > matched_det.size:
             free = np.ones(m, dtype=bool)
             free[matched_det] = False
             self._birth(np.nonzero(free)[0], boxes, class_ids, scores, sweep, col)
+            resized = True
+        if resized:
+            self._bind()
 
         out = np.nonzero(self.tsu == 0)[0]  # updated or born now; in id order already
         hits = self.hits[out]
@@ -865,12 +891,6 @@ class _BatchedBackend:
             hits,
             np.zeros(out.size, dtype=bool),
         )
-        dead = self.tsu >= cfg.max_age
-        if dead.any():
-            # Tracks before the first dead one stay put; short-lived tracks (false positives) are
-            # the newest, so the compaction usually moves only a few.
-            first = int(np.argmax(dead))
-            self._compact(first, ~dead[first:])
         return output, fills
 
     def _fill_gaps(self, rows: np.ndarray, new_box: np.ndarray, sweep: int) -> "_GapFills | None":
@@ -931,6 +951,8 @@ class _BatchedBackend:
         )
 
     def _birth(self, dets, boxes, class_ids, scores, sweep, col) -> None:
+        """Start a track for each detection `dets`, after the live ones; the views are stale until
+        `_bind`."""
         b = dets.size
         n = self.n
         if n + b > self._buffers[0].shape[1]:
@@ -953,7 +975,6 @@ class _BatchedBackend:
         flags[:, col] = _VALID
         self.next_id += b
         self.n = n + b
-        self._bind()
 
     def history(self, track_ids, horizon, sweep, timestamps):
         rows = np.searchsorted(self.ids, track_ids)
