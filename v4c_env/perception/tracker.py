@@ -898,55 +898,36 @@ class _BatchedBackend:
         their history; returns the fills as flat rows."""
         cfg = self.config
         gap = sweep - self.last_sweep[rows] - 1
-        sel = np.nonzero((gap >= 1) & (gap <= cfg.max_gap))[0]
+        sel = np.flatnonzero((gap >= 1) & (gap <= cfg.max_gap))
         if not sel.size:
             return None
-        g = gap[sel]
-        if g.max() == 1:
-            # Every gap is one sweep (the usual case): one fill per track, at the previous sweep, and
-            # the rows are in id order already.
-            r = rows[sel]
-            start = self.last_box[:, r].T
-            end = new_box[:, sel].T
-            filled = interpolate_boxes(start, end, 0.5)
-            if cfg.history > 1:
-                col = (sweep - 1) % cfg.history
-                self.past[r, col] = filled
-                self.flags[r, col] = _VALID | _INTERP
-            hits = self.hits[r]
-            return _GapFills(
-                np.full(r.size, sweep - 1, dtype=np.int64),
-                self.ids[r],
-                filled,
-                self.cls[r].astype(np.int16),
-                self.score_sum[r] / hits,
-                _fill_velocity(start, end, 2.0, cfg.sweep_hz),
-                hits,
-            )
-        # One row per (track, missed sweep): track sel[i] repeated gap times, k = 1..gap.
-        entry = np.repeat(sel, g)
-        k = np.arange(entry.size) - np.repeat(np.cumsum(g) - g, g) + 1
-        steps = gap[entry] + 1
+        gap = gap[sel]
+        # One entry per (track, missed sweep `back` sweeps ago): row-major over (back, descending;
+        # track), the entries come out sorted by (sweep, id) as `rows` is in id order.
+        backs = np.arange(gap.max(), 0, -1)
+        which, entry = np.nonzero(gap >= backs[:, None])
+        back = backs[which]
+        steps = gap[entry] + 1  # sweeps from the last box before the gap to the new one
+        fraction = (steps - back) / steps
+        entry = sel[entry]
         r = rows[entry]
         start = self.last_box[:, r].T
         end = new_box[:, entry].T
-        filled = interpolate_boxes(start, end, k / steps)
-        fill_sweep = sweep - steps + k
-        in_window = sweep - fill_sweep < cfg.history
-        col = fill_sweep[in_window] % cfg.history
-        self.past[r[in_window], col] = filled[in_window]
-        self.flags[r[in_window], col] = _VALID | _INTERP
-        ids = self.ids[r]
-        order = np.lexsort((ids, fill_sweep))
-        r = r[order]
+        filled = interpolate_boxes(start, end, fraction)
+        ring_r, ring_c, ring_box = r, (sweep - back) % cfg.history, filled
+        inside = back < cfg.history  # older sweeps have left the history ring
+        if not inside.all():
+            ring_r, ring_c, ring_box = ring_r[inside], ring_c[inside], ring_box[inside]
+        self.past[ring_r, ring_c] = ring_box
+        self.flags[ring_r, ring_c] = _VALID | _INTERP
         hits = self.hits[r]
         return _GapFills(
-            fill_sweep[order],
-            ids[order],
-            filled[order],
+            sweep - back,
+            self.ids[r],
+            filled,
             self.cls[r].astype(np.int16),
             self.score_sum[r] / hits,
-            _fill_velocity(start[order], end[order], steps[order], cfg.sweep_hz),
+            _fill_velocity(start, end, steps, cfg.sweep_hz),
             hits,
         )
 
