@@ -19,6 +19,8 @@ from v4c_env.perception.detector import (
     _CLUTTER_CLASS_CDF,
     _CROWD_RADIUS_M,
     _Geometry,
+    _ar1,
+    _markov,
     detect_scene,
     detection_probability,
     oracle_detections,
@@ -582,3 +584,48 @@ def test_clutter_class_draw_is_generator_choice():
             got = np.searchsorted(_CLUTTER_CLASS_CDF, b.random(count), side="right")
             np.testing.assert_array_equal(got, want)
         assert a.random() == b.random()  # the same numbers were used
+
+
+def _reference_ar1(rng, shape, rho):
+    """One AR(1) process as the plain recursion over time (the oracle of the batched `_ar1`)."""
+    eps = rng.standard_normal(shape)
+    out = np.empty(shape)
+    out[0] = eps[0]
+    for t in range(1, shape[0]):
+        out[t] = rho * out[t - 1] + np.sqrt(1.0 - rho * rho) * eps[t]
+    return out
+
+
+def test_ar1_processes_side_by_side_equal_one_recursion_each():
+    processes = [((5,), 0.85), ((5, 3), 0.9), ((2, 2), 0.0), ((4,), 0.9)]
+    for num_steps in (1, 2, 30):
+        got = _ar1(np.random.default_rng(3), num_steps, processes)
+        rng = np.random.default_rng(3)
+        for array, (shape, rho) in zip(got, processes):
+            np.testing.assert_array_equal(array, _reference_ar1(rng, (num_steps, *shape), rho))
+
+
+def _reference_markov(rng, shape, p_on, p_off):
+    """Two-state chains stepped sweep by sweep (the oracle of the loop-free `_markov`)."""
+    p_on = np.broadcast_to(np.clip(p_on, 0.0, 1.0), shape)
+    u = rng.random(shape)
+    state = np.empty(shape, dtype=bool)
+    denom = p_on[0] + p_off
+    state[0] = u[0] < np.divide(p_on[0], denom, out=np.zeros(shape[1:]), where=denom > 0)
+    for t in range(1, shape[0]):
+        state[t] = np.where(state[t - 1], u[t] >= p_off, u[t] < p_on[t])
+    return state
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 60), st.integers(0, 12), st.sampled_from([0.0, 0.05, 0.3, 1.0]))
+def test_markov_equals_the_chain_stepped_in_time(seed, num_steps, n, p_off):
+    rng = np.random.default_rng(seed)
+    # Per-sweep and per-object rates, with the extremes 0 and 1 among them.
+    p_on = rng.choice([0.0, 0.02, 0.2, 0.7, 1.0, 1.5], size=(num_steps, n))
+    got = _markov(np.random.default_rng(seed + 1), (num_steps, n), p_on, p_off)
+    want = _reference_markov(np.random.default_rng(seed + 1), (num_steps, n), p_on, p_off)
+    np.testing.assert_array_equal(got, want)
+    rates = p_on[:1]  # broadcast from one row, as for the class confusion
+    got = _markov(np.random.default_rng(seed), (num_steps, n), rates, p_off)
+    np.testing.assert_array_equal(got, _reference_markov(np.random.default_rng(seed), (num_steps, n), rates, p_off))

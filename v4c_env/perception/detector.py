@@ -31,6 +31,7 @@ same detections.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -223,7 +224,7 @@ def shared_errors(scene: Scene, config: PerceptionConfig, rng: np.random.Generat
     """Draw the error processes the models share for `scene`."""
     shape = (scene.num_sweeps, scene.num_tracks)
     cls = scene.class_ids.astype(np.int64)
-    latent = _ar1(rng, shape, config.miss_correlation)
+    (latent,) = _ar1(rng, scene.num_sweeps, [((scene.num_tracks,), config.miss_correlation)])
     rate = config.confusion_share * _confusion_rate(config, cls)
     confused = _markov(rng, shape, rate[None, :], config.confusion_exit)
     pick = rng.random(scene.num_tracks)
@@ -254,19 +255,29 @@ class _Geometry:
             # One tree for all sweeps: each sweep on its own plane, farther apart than the radius, so
             # that only objects of the same sweep count, at their exact 2-D distance.
             xyz = np.column_stack([scene.boxes[t, n, :2], t * (3.0 * _CROWD_RADIUS_M)])
-            counts = cKDTree(xyz).query_ball_point(xyz, r=_CROWD_RADIUS_M, return_length=True)
-            self.neighbours[t, n] = counts - 1
+            # Each pair within the radius (<=, as a ball query counts) is a neighbour of both ends;
+            # listing pairs is faster than a ball query per object.
+            pairs = cKDTree(xyz).query_pairs(r=_CROWD_RADIUS_M, output_type="ndarray")
+            self.neighbours[t, n] = np.bincount(pairs.ravel(), minlength=len(t))
 
 
-def _ar1(rng: np.random.Generator, shape: tuple, rho: float) -> np.ndarray:
-    """A stationary unit-variance AR(1) process along axis 0 of `shape`."""
-    eps = rng.standard_normal(shape)
-    out = np.empty(shape)
+def _ar1(rng: np.random.Generator, num_steps: int, processes: list[tuple[tuple, float]]) -> list[np.ndarray]:
+    """Stationary unit-variance AR(1) processes along axis 0: one (num_steps, *shape) array per
+    (shape, rho) of `processes`, their innovations drawn from `rng` one process after the other.
+
+    The processes run side by side through one recursion (rho per column): one Python loop over
+    time for all of them, with the same draws and arithmetic as one recursion each.
+    """
+    sizes = [math.prod(shape) for shape, _ in processes]
+    eps = np.concatenate([rng.standard_normal((num_steps, size)) for size in sizes], axis=1)
+    rho = np.repeat([rho for _, rho in processes], sizes)
+    # The innovations, to which the recursion adds the memory in place.
+    out = np.sqrt(1.0 - rho * rho) * eps
     out[0] = eps[0]
-    innovation = np.sqrt(1.0 - rho * rho)
-    for t in range(1, shape[0]):
-        out[t] = rho * out[t - 1] + innovation * eps[t]
-    return out
+    for t in range(1, num_steps):
+        out[t] += rho * out[t - 1]
+    blocks = np.split(out, np.cumsum(sizes)[:-1], axis=1)
+    return [block.reshape(num_steps, *shape) for block, (shape, _) in zip(blocks, processes)]
 
 
 def _markov(rng: np.random.Generator, shape: tuple, p_on: np.ndarray, p_off: float) -> np.ndarray:
@@ -276,13 +287,23 @@ def _markov(rng: np.random.Generator, shape: tuple, p_on: np.ndarray, p_off: flo
     """
     p_on = np.broadcast_to(np.clip(p_on, 0.0, 1.0), shape)
     u = rng.random(shape)
-    state = np.empty(shape, dtype=bool)
     denom = p_on[0] + p_off
     stationary = np.divide(p_on[0], denom, out=np.zeros(shape[1:]), where=denom > 0)
-    state[0] = u[0] < stationary
-    for t in range(1, shape[0]):
-        state[t] = np.where(state[t - 1], u[t] >= p_off, u[t] < p_on[t])
-    return state
+    # A step is state[t] = (u[t] >= p_off) if state[t - 1] else (u[t] < p_on[t]). Where the two
+    # tests agree, the new state is their answer whatever the old one was (a reset); where only the
+    # second holds, the state flips; otherwise it stays. So each state is its last reset's value,
+    # flipped once per flip since, which needs no loop over time.
+    stay_on = u >= p_off
+    switch_on = u < p_on
+    reset = stay_on == switch_on
+    reset[0] = True
+    value = stay_on.copy()
+    value[0] = u[0] < stationary
+    flips = np.cumsum(switch_on & ~stay_on, axis=0)
+    steps = np.arange(shape[0]).reshape((-1,) + (1,) * (len(shape) - 1))
+    last_reset = np.maximum.accumulate(np.where(reset, steps, 0), axis=0)
+    flips_since = flips - np.take_along_axis(flips, last_reset, axis=0)
+    return np.take_along_axis(value, last_reset, axis=0) ^ (flips_since % 2 == 1)
 
 
 def detection_probability(
@@ -346,7 +367,9 @@ def simulate_model(
         & (np.abs(geometry.ego_xyz[..., 1]) < model.range_m)
     )
     p_detect = detection_probability(config, model, cls[None, :], points, r, geometry.neighbours)
-    own = _ar1(rng, (T, N), config.miss_correlation)
+    # The model's own miss latent, then its centre, size and yaw errors (time-correlated).
+    rho_miss, rho_loc = config.miss_correlation, config.localization_correlation
+    own, e_centre, e_size, e_yaw = _ar1(rng, T, [((N,), rho_miss), ((N, 3), rho_loc), ((N, 3), rho_loc), ((N,), rho_loc)])
     share = config.model_miss_share
     latent = np.sqrt(share) * shared.miss_latent + np.sqrt(1.0 - share) * own
     detected = in_grid & (ndtr(latent) < p_detect)
@@ -356,9 +379,6 @@ def simulate_model(
     sigma_c = loc * (
         config.centre_sigma_m + config.centre_sigma_per_50m * far + config.centre_sigma_sparse_m * sparse
     )
-    e_centre = _ar1(rng, (T, N, 3), config.localization_correlation)
-    e_size = _ar1(rng, (T, N, 3), config.localization_correlation)
-    e_yaw = _ar1(rng, (T, N), config.localization_correlation)
     yaw_true = scene.boxes[..., 6]
     # Boxes are less certain along their length than across it.
     along = 1.25 * sigma_c * e_centre[..., 0]
@@ -406,7 +426,7 @@ def simulate_model(
     ghost_offset = rng.normal(0.0, config.ghost_offset_m, (T, N, 2))
     ghost_scale = rng.uniform(*config.ghost_score_factor, (T, N))
     ghost_same = rng.random((T, N)) < _GHOST_SAME_CLASS_PROB
-    ghost_size = np.exp(rng.normal(0.0, 0.1, (T, N, 3)))
+    ghost_log_size = rng.normal(0.0, 0.1, (T, N, 3))
     ghost_flip = rng.random((T, N)) < 0.2
 
     clutter = _clutter(scene, config, model, rng, fp)
@@ -418,7 +438,7 @@ def simulate_model(
     ghost_centre = centre[tg, ng]
     ghost_centre[:, :2] += ghost_offset[tg, ng]
     ghost_boxes = np.concatenate(
-        [ghost_centre, size[tg, ng] * ghost_size[tg, ng], wrap_angle(yaw[tg, ng] + np.pi * ghost_flip[tg, ng])[:, None]],
+        [ghost_centre, size[tg, ng] * np.exp(ghost_log_size[tg, ng]), wrap_angle(yaw[tg, ng] + np.pi * ghost_flip[tg, ng])[:, None]],
         axis=1,
     )
     ghost_labels = np.where(ghost_same[tg, ng], label[tg, ng], alternative[ng])
