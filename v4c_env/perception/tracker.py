@@ -786,8 +786,8 @@ class _BatchedBackend:
         takes the reciprocal of S as filterpy does: the states and covariances come out
         bit-identical to filterpy's (which keeps exact IoU ties breaking alike).
         """
-        f = self.table[:_T_FILTER, rows]
-        x, Pd, Pxv, Pvx, Pvv = f[_T_X], f[_T_PD], f[_T_PXV], f[_T_PVX], f[_T_PVV]
+        f = np.take(self.table[:_T_FILTER], rows, axis=1)  # (26, k); take, unlike [:, rows], gives C order
+        x = f[_T_X]
         # orientation_correction, less the wrap of the prediction: yaw is kept in [-pi, pi) by
         # births and updates, and the prediction does not move it.
         pred = x[6]
@@ -801,24 +801,30 @@ class _BatchedBackend:
             pred = np.where(seam, pred + np.where(obs > 0, 2 * np.pi, -2 * np.pi), pred)
         x[6] = pred
         z[6] = obs
-        y = z - x[:7]
+        # Each field block of f is contiguous, so the equations run on flat views (entry i * k + j
+        # is row i of track j): one-dimensional numpy calls cost about half of two-dimensional ones.
+        # The first 3k entries of a 7-row block are its x, y, z rows, those the velocities pair with.
+        k3 = 3 * rows.size
+        y = (z - x[:7]).reshape(-1)
+        xo, xv = x[:7].reshape(-1), x[7:].reshape(-1)
+        Pd, Pxv, Pvx, Pvv = (f[block].reshape(-1) for block in (_T_PD, _T_PXV, _T_PVX, _T_PVV))
         S = Pd + 1.0  # H P H^T + R, diagonal
         SI = 1.0 / S  # filterpy multiplies by inv(S), exactly 1 / S for a diagonal S
         Kd = Pd * SI
-        Kv = Pvx * SI[:3]
-        x[:7] += Kd * y
-        x[7:] += Kv * y[:3]
+        Kv = Pvx * SI[:k3]
+        xo += Kd * y
+        xv += Kv * y[:k3]
         A = 1.0 - Kd  # diagonal of I - K H on the observed rows; -Kv below it
         nKv = -Kv
         Mxx = A * Pd  # (I - K H) P
-        Mxv = A[:3] * Pxv
-        Mvx = nKv * Pd[:3] + Pvx
+        Mxv = A[:k3] * Pxv
+        Mvx = nKv * Pd[:k3] + Pvx
         Mvv = nKv * Pxv + Pvv
         # Joseph form with R = I, as filterpy computes it: (I - K H) P (I - K H)^T + K K^T.
-        Kx = Kd[:3]
+        Kx = Kd[:k3]
         Pvv[:] = (Mvx * nKv + Mvv) + Kv * Kv
-        Pvx[:] = Mvx * A[:3] + Kv * Kx
-        Pxv[:] = (Mxx[:3] * nKv + Mxv) + Kx * Kv
+        Pvx[:] = Mvx * A[:k3] + Kv * Kx
+        Pxv[:] = (Mxx[:k3] * nKv + Mxv) + Kx * Kv
         Pd[:] = Mxx * A + Kd * Kd
         x[6] = wrap_angle(x[6])
         self.table[:_T_FILTER, rows] = f
