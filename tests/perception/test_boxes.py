@@ -230,3 +230,8 @@ def test_dense_and_sorted_candidate_searches_agree(seed):
         sweep = B._sorted_pairs(a, b, ra, rb, *groups)
         np.testing.assert_array_equal(dense[0], sweep[0])
         np.testing.assert_array_equal(dense[1], sweep[1])
+    # Labels known to lie in [0, 4): the x windows use each group's own largest box.
+    by_group = B._sorted_pairs(a, b, ra, rb, ga, gb, num_groups=4)
+    dense = B._dense_pairs(a, b, ra, rb, ga, gb)
+    np.testing.assert_array_equal(dense[0], by_group[0])
+    np.testing.assert_array_equal(dense[1], by_group[1])

@@ -307,9 +307,11 @@ def _overlapping_pairs(
     groups_a: np.ndarray | None = None,
     groups_b: np.ndarray | None = None,
     ordered: bool = True,
+    num_groups: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unchecked `overlapping_pairs`; `ordered=False` skips the row-major sort (the tracker sorts
-    the pairs by IoU anyway)."""
+    the pairs by IoU anyway); `num_groups` says the labels are integers in [0, num_groups), which
+    lets the sweep along x use each group's own largest box (the tracker's classes)."""
     n, m = a.shape[0], b.shape[0]
     if n == 0 or m == 0:
         empty = np.zeros(0, dtype=np.int64)
@@ -320,7 +322,7 @@ def _overlapping_pairs(
     radius_b = 0.5 * np.hypot(b[:, 3], b[:, 4]) + _INSIDE_EPS
     if n * m <= _DENSE_PAIRS:
         return _dense_pairs(a, b, radius_a, radius_b, groups_a, groups_b)
-    return _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b, ordered)
+    return _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b, ordered, num_groups)
 
 
 def _dense_pairs(a, b, radius_a, radius_b, groups_a, groups_b):
@@ -334,19 +336,27 @@ def _dense_pairs(a, b, radius_a, radius_b, groups_a, groups_b):
     return ia.astype(np.int64), ib.astype(np.int64)
 
 
-def _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b, ordered=True):
+def _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b, ordered=True, num_groups=None):
     """Sweep along x: candidates of a box of `a` are the boxes of `b` (of its group) within its reach in x.
 
     Groups are laid side by side on the x axis (group g shifted by g spans), so one sort and two
     binary searches serve all of them; memory stays linear in the number of candidates, which a
-    sweep with thousands of boxes needs.
+    sweep with thousands of boxes needs. The tracker calls this every sweep with ~100 boxes a
+    side, where the number of numpy calls sets the cost: coordinates are read as 1-D columns.
     """
     n, m = a.shape[0], b.shape[0]
-    xa, xb = a[:, 0], b[:, 0]
-    reach = radius_a + radius_b.max()
+    xa, ya, xb, yb = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
+    if num_groups is None:
+        reach = radius_a + radius_b.max()
+    else:
+        # A bus's reach need not widen a pedestrian's window: the largest radius of each group.
+        largest = np.zeros(num_groups)
+        np.maximum.at(largest, groups_b, radius_b)
+        reach = radius_a + largest[groups_a]
     if groups_a is not None:
-        low = min(xa.min(), xb.min())
-        span = max(xa.max(), xb.max()) - low + 2.0 * reach.max() + 1.0
+        x = np.concatenate((xa, xb))
+        low = x.min()
+        span = x.max() - low + 2.0 * reach.max() + 1.0
         key_a = groups_a * span + (xa - low)
         key_b = groups_b * span + (xb - low)
     else:
@@ -354,15 +364,15 @@ def _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b, ordered=True):
     order_b = np.argsort(key_b, kind="stable")
     sorted_b = key_b[order_b]
     # The margin absorbs the rounding of the shifted keys; the exact test below decides.
-    margin = 1e-6 * (1.0 + np.abs(key_a))
-    lo = np.searchsorted(sorted_b, key_a - reach - margin, side="left")
-    hi = np.searchsorted(sorted_b, key_a + reach + margin, side="right")
-    count = hi - lo
-    ia = np.repeat(np.arange(n, dtype=np.int64), count)
-    offset = np.arange(ia.size) - np.repeat(np.cumsum(count) - count, count)
-    ib = order_b[lo[ia] + offset].astype(np.int64)
+    window = reach + 1e-6 * (1.0 + np.abs(key_a))
+    lo = np.searchsorted(sorted_b, key_a - window, side="left")
+    count = np.searchsorted(sorted_b, key_a + window, side="right") - lo
+    # Candidate j of box i sits at sorted position lo[i] + j, i.e. at its flat index plus
+    # lo[i] - (number of candidates before box i).
+    ia = np.repeat(np.arange(n), count)
+    ib = order_b[np.arange(ia.size) + np.repeat(lo - (np.cumsum(count) - count), count)]
     dx = xa[ia] - xb[ib]
-    dy = a[ia, 1] - b[ib, 1]
+    dy = ya[ia] - yb[ib]
     rr = radius_a[ia] + radius_b[ib]
     # Groups need no check here: their key ranges lie more than any reach apart.
     keep = dx * dx + dy * dy <= rr * rr

@@ -842,7 +842,7 @@ class _BatchedBackend:
         matched_det = matched_trk = np.zeros(0, dtype=np.int64)
         if self.n and m:
             predicted = self.x[:7]  # (7, n), box order
-            di, ti = _overlapping_pairs(boxes, predicted.T, class_ids, self.cls, ordered=False)
+            di, ti = _overlapping_pairs(boxes, predicted.T, class_ids, self.cls, ordered=False, num_groups=NUM_CLASSES)
             if di.size:
                 pairs = np.empty((7, 2, di.size))
                 pairs[:, 0] = boxes[di].T
