@@ -25,7 +25,7 @@ from v4c_env.perception.detector import (
     detection_probability,
     oracle_detections,
 )
-from v4c_env.perception.ensemble import ensemble, ensemble_sweeps
+from v4c_env.perception.ensemble import close_pairs, ensemble, ensemble_sweeps
 from v4c_env.scene import Scene, SceneMap
 from v4c_env.taxonomy import CATEGORY_TO_ID, NUM_CLASSES
 
@@ -629,3 +629,21 @@ def test_markov_equals_the_chain_stepped_in_time(seed, num_steps, n, p_off):
     rates = p_on[:1]  # broadcast from one row, as for the class confusion
     got = _markov(np.random.default_rng(seed), (num_steps, n), rates, p_off)
     np.testing.assert_array_equal(got, _reference_markov(np.random.default_rng(seed), (num_steps, n), rates, p_off))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(0, 200), st.integers(1, 30), st.sampled_from([0.0, 5000.0]))
+def test_close_pairs_are_the_same_group_pairs_within_the_radius(seed, n, num_groups, origin):
+    rng = np.random.default_rng(seed)
+    # City-frame coordinates (far from the origin), clusters, and a pair exactly at the radius.
+    xy = origin + rng.uniform(-8, 8, (n, 2))
+    xy[n // 2 :] = xy[: n - n // 2] + rng.normal(0, 0.7, (n - n // 2, 2))
+    group = rng.integers(0, num_groups, n)
+    if n >= 2:
+        xy[1] = xy[0] + [1.0, 0.0]
+        group[1] = group[0]
+    i, j, d = close_pairs(xy, group, 1.0)
+    dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    want = {(a, b) for a, b in zip(*np.nonzero((dist <= 1.0) & (group[:, None] == group[None]))) if a < b}
+    assert set(zip(i.tolist(), j.tolist())) == want and len(i) == len(want)
+    np.testing.assert_array_equal(d, dist[i, j])

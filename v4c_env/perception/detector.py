@@ -36,7 +36,6 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.special import expit, ndtr
 
 from v4c_env.perception.config import (
@@ -50,7 +49,7 @@ from v4c_env.perception.config import (
     PerceptionConfig,
 )
 from v4c_env.perception.detections import Detections
-from v4c_env.perception.ensemble import ensemble_sweeps
+from v4c_env.perception.ensemble import close_pairs, ensemble_sweeps
 from v4c_env.scene import Scene, wrap_angle
 from v4c_env.taxonomy import NUM_CLASSES
 
@@ -251,14 +250,9 @@ class _Geometry:
         self.points = np.where(scene.valid, scene.visibility, 0).astype(np.float64)
         self.neighbours = np.zeros(scene.valid.shape)
         t, n = np.nonzero(scene.valid)
-        if len(t) > 1:
-            # One tree for all sweeps: each sweep on its own plane, farther apart than the radius, so
-            # that only objects of the same sweep count, at their exact 2-D distance.
-            xyz = np.column_stack([scene.boxes[t, n, :2], t * (3.0 * _CROWD_RADIUS_M)])
-            # Each pair within the radius (<=, as a ball query counts) is a neighbour of both ends;
-            # listing pairs is faster than a ball query per object.
-            pairs = cKDTree(xyz).query_pairs(r=_CROWD_RADIUS_M, output_type="ndarray")
-            self.neighbours[t, n] = np.bincount(pairs.ravel(), minlength=len(t))
+        # Each pair of one sweep within the radius (inclusive) is a neighbour of both ends.
+        i, j, _ = close_pairs(scene.boxes[t, n, :2], t, _CROWD_RADIUS_M)
+        self.neighbours[t, n] = np.bincount(np.concatenate([i, j]), minlength=len(t))
 
 
 def _ar1(rng: np.random.Generator, num_steps: int, processes: list[tuple[tuple, float]]) -> list[np.ndarray]:

@@ -151,16 +151,37 @@ def _close_pairs(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(earlier, later) ranks of the pairs of boxes of one sweep and class whose 2-D centres are
     closer than `radius_m` (strictly). The boxes are ranked, so that (sweep, class) runs are contiguous."""
-    n = len(ranked_xy)
-    if n < 2:
+    if len(ranked_xy) < 2:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    # Number the (sweep, class) runs and lift each onto its own plane, farther apart than the
-    # radius: one tree finds the pairs of all groups, and within a group the distance is the 2-D
-    # one exactly (the third coordinates are equal).
     new_group = np.r_[True, (ranked_sweep[1:] != ranked_sweep[:-1]) | (ranked_cls[1:] != ranked_cls[:-1])]
-    plane = (np.cumsum(new_group) - 1) * (3.0 * radius_m)
-    pairs = cKDTree(np.column_stack([ranked_xy, plane])).query_pairs(r=radius_m, p=2.0, output_type="ndarray")
-    # Pairs come as (i, j) with i < j; the tree keeps distances <= r, the merge wants < r.
-    d = np.linalg.norm(ranked_xy[pairs[:, 0]] - ranked_xy[pairs[:, 1]], axis=1)
-    pairs = pairs[d < radius_m]
-    return pairs[:, 0], pairs[:, 1]
+    earlier, later, distance = close_pairs(ranked_xy, np.cumsum(new_group) - 1, radius_m)
+    strict = distance < radius_m
+    return earlier[strict], later[strict]
+
+
+def close_pairs(xy: np.ndarray, group: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs of points of the same group within `radius_m` (inclusive) of each other.
+
+    Args:
+        xy: (N, 2) float64 points.
+        group: (N,) int >= 0.
+        radius_m: > 0.
+
+    Returns:
+        i, j (K,) int64 with i < j, and their distances (K,), from the unshifted points.
+    """
+    if len(xy) < 2:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0)
+    # One 2-D tree for all groups: each group is shifted along x past the span of the previous
+    # ones, so that points of different groups lie farther apart than the radius. The shift rounds
+    # the coordinates (far below a micrometre), so the tree is asked for a slightly larger radius
+    # and the distances are taken from the true points.
+    x = xy[:, 0]
+    span = np.ptp(x) + 2.0 * radius_m + 1.0
+    shifted = np.column_stack([(x - x.min()) + group * span, xy[:, 1]])
+    slack = 1e-9 * (np.abs(shifted).max() + radius_m)
+    pairs = cKDTree(shifted).query_pairs(r=radius_m + slack, p=2.0, output_type="ndarray")
+    i, j = pairs[:, 0], pairs[:, 1]
+    distance = np.linalg.norm(xy[i] - xy[j], axis=1)
+    keep = (distance <= radius_m) & (group[i] == group[j])
+    return i[keep], j[keep], distance[keep]
