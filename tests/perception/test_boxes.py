@@ -235,3 +235,19 @@ def test_dense_and_sorted_candidate_searches_agree(seed):
     dense = B._dense_pairs(a, b, ra, rb, ga, gb)
     np.testing.assert_array_equal(dense[0], by_group[0])
     np.testing.assert_array_equal(dense[1], by_group[1])
+
+
+@SETTINGS
+@given(boxes(), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0),
+       st.sampled_from([0.0, 1e-10, 1e-8, 3e-7, 2e-6, 1e-4]), st.sampled_from([0.0, math.pi / 2, math.pi]), offset)
+def test_aligned_and_nearly_aligned_pairs_match_shapely(a, fx, fy, skew, turn, off):
+    # Relative yaws at and around multiples of pi/2 go through the kernel's three paths: exact
+    # rectangle overlap, vertex kernel, edge clipping.
+    b = a.copy()
+    b[0] += fx * a[3]
+    b[1] += fy * a[4]
+    b[3], b[4] = a[4] * 1.3, a[3] * 0.7
+    b[6] = a[6] + turn + skew
+    a, b = shifted(a, off), shifted(b, off)
+    assert bev_intersection_area(a[None], b[None])[0, 0] == pytest.approx(shapely_area(a, b), abs=TOL)
+    assert iou_3d(a[None], b[None])[0, 0] == pytest.approx(shapely_iou_3d(a, b), abs=TOL)

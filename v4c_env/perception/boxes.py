@@ -157,10 +157,22 @@ def _pair_intersection_points(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # rectangle), and up to which edge clipping, dividing by the sine, is left to the vertex kernel.
 _ALIGNED = 1e-9
 _SKEW = 1e-6
-# A box's corners counter-clockwise from front-left, then its edges corner[i] -> corner[i + 1], along
-# its length (U, times l) and width (V, times w) axes: the corners are (+-l/2, +-w/2).
-_CORNER_EDGE_U = np.array([0.5, -0.5, -0.5, 0.5, -1.0, 0.0, 1.0, 0.0])[:, None]
-_CORNER_EDGE_V = np.array([0.5, 0.5, -0.5, -0.5, 0.0, -1.0, 0.0, 1.0])[:, None]
+
+
+def _point_matrix() -> np.ndarray:
+    """(16, 6): the u and v coordinates of a box's 4 corners (counter-clockwise from front-left)
+    and 4 edges (corner i -> i + 1) in a clipping frame, from its length axis times l (u, v), its
+    width axis times w (u, v; stored negated in u, see the kernel) and its centre (u, v)."""
+    along = np.array([0.5, -0.5, -0.5, 0.5, -1.0, 0.0, 1.0, 0.0])  # corners (+-l/2, +-w/2), edges
+    across = np.array([0.5, 0.5, -0.5, -0.5, 0.0, -1.0, 0.0, 1.0])
+    corner = np.array([1.0] * 4 + [0.0] * 4)  # edges are vectors: no centre
+    zero = np.zeros(8)
+    u = np.column_stack([along, -across, zero, zero, corner, zero])
+    v = np.column_stack([zero, zero, along, across, zero, corner])
+    return np.vstack([u, v])
+
+
+_POINTS = _point_matrix()
 
 
 def _stacked_intersection_kernel(g: np.ndarray) -> np.ndarray:
@@ -177,42 +189,50 @@ def _stacked_intersection_kernel(g: np.ndarray) -> np.ndarray:
 
     The tracker calls this with ~100 pairs a sweep, where the number of numpy calls, not their
     size, sets the cost: every array keeps the pairs on its last axis (numpy's inner loops are then
-    long) and both boxes of a pair, both axes of a point, go through each call together.
+    long), both boxes of a pair and both axes of a point go through each call together, and one
+    small matrix product places all corners and edges.
     """
     p = g.shape[2]
     if p == 0:
         return np.zeros(0)
     c = np.cos(g[6])  # (2, P): a, b
     s = np.sin(g[6])
-    # Row 0: b's yaw relative to a's as seen from b, i.e. turned by -(yaw_b - yaw_a); row 1: +.
-    cos_rel = c * c[::-1] + s * s[::-1]
-    sin_rel = s * c[::-1] - c * s[::-1]
+    ca, cb = c
+    sa, sb = s
+    cos_rel = ca * cb + sa * sb  # b's yaw relative to a's
+    sin_rel = ca * sb - sa * cb
     dx = g[0, 1] - g[0, 0]  # the difference first: city coordinates reach 1e4 m
     dy = g[1, 1] - g[1, 0]
-    # centre[:, k]: b's centre minus a's, in box k's axes (u along its length, v along its width).
-    centre = np.empty((2, 2, p))
-    np.add(dx * c, dy * s, out=centre[0])
-    np.subtract(dy * c, dx * s, out=centre[1])
-    # Corners and edges (u / v, box, 8, P): a's in b's axes about a's centre, b's in a's axes about
-    # a's centre; both halves then share an origin, as Green's sum needs.
-    lu = _CORNER_EDGE_U * g[3][:, None, :]
-    lv = _CORNER_EDGE_V * g[4][:, None, :]
-    cr = cos_rel[:, None, :]
-    sr = sin_rel[:, None, :]
-    geo = np.empty((2, 2, 8, p))
-    np.subtract(cr * lu, sr * lv, out=geo[0])
-    np.add(sr * lu, cr * lv, out=geo[1])
-    geo[:, 1, :4] += centre[:, 0, None, :]
-    start, step = geo[:, :, :4], geo[:, :, 4:]
-    # Slabs of the clipping box about a's centre: b's, centred at centre[:, 1] (in b's axes), clip
+    # b's centre minus a's along box k's length (cu[k]) and width (cv[k]) axes.
+    cu = dx * c + dy * s
+    cv = dy * c - dx * s
+    # Each box in the other's axes: a's turned by -rel (into b's), b's by +rel (into a's), both
+    # about a's centre, so that Green's sum has one origin.
+    turn = np.empty((2, p))
+    np.negative(sin_rel, out=turn[0])
+    turn[1] = sin_rel
+    basis = np.empty((6, 2, p))
+    np.multiply(cos_rel, g[3], out=basis[0])
+    np.multiply(turn, g[4], out=basis[1])  # the width axis's u is -turn w: _POINTS negates it
+    np.multiply(turn, g[3], out=basis[2])
+    np.multiply(cos_rel, g[4], out=basis[3])
+    basis[4:, 0] = 0.0
+    basis[4, 1] = cu[0]
+    basis[5, 1] = cv[0]
+    # Each entry is a sum of at most two exact products (the matrix holds 0, +-1/2, +-1): the
+    # same value whatever the BLAS's order.
+    points = (_POINTS @ basis.reshape(6, 2 * p)).reshape(2, 8, 2, p)  # (u / v, 8, box, P)
+    start, step = points[:, :4], points[:, 4:]
+    # The clipping box's slabs about a's centre: b's, centred at (cu[1], cv[1]) in b's axes, clip
     # a's edges; a's, centred at 0, clip b's.
     half = 0.5 * g[3:5, ::-1]  # (l / w, box, P): the clipping box's half sizes
     middle = np.zeros((2, 2, p))
-    middle[:, 0] = centre[:, 1]
-    low = (middle - half)[:, :, None, :]
-    high = (middle + half)[:, :, None, :]
+    middle[0, 0] = cu[1]
+    middle[1, 0] = cv[1]
+    low = (middle - half)[:, None]
+    high = (middle + half)[:, None]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # aligned pairs, replaced below
-        t_low = (low - start) / step  # (u / v, box, 4 edges, P)
+        t_low = (low - start) / step  # (u / v, 4 edges, box, P)
         t_high = (high - start) / step
     enter = np.minimum(t_low, t_high)
     leave = np.maximum(t_low, t_high)
@@ -221,36 +241,38 @@ def _stacked_intersection_kernel(g: np.ndarray) -> np.ndarray:
     np.maximum(t0, 0.0, out=t0)
     np.minimum(t1, 1.0, out=t1)
     # The clipped part of each edge weighs its parameter length (when positive) times cross(p, r).
-    weighted = np.fmax(t1 - t0, 0.0) * (start[0] * step[1] - start[1] * step[0])  # (box, 4, P)
-    w = weighted[0] + weighted[1]
+    weighted = np.fmax(t1 - t0, 0.0) * (start[0] * step[1] - start[1] * step[0])  # (4, box, P)
     # Explicit sums: an axis reduction may sum in another order for P = 1, and both tracker
     # backends must see identical values whatever the other pairs of the call.
-    area = 0.5 * ((w[0] + w[1]) + (w[2] + w[3]))
+    w = (weighted[0] + weighted[1]) + (weighted[2] + weighted[3])
+    area = 0.5 * (w[0] + w[1])
     # The intersection lies in both footprints; the bound makes a degenerate box's exactly 0 (fmax
     # drops its NaN) and keeps the IoU of identical boxes at most 1 despite rounding.
     footprint = g[3] * g[4]
     area = np.fmin(np.fmax(area, 0.0), np.minimum(footprint[0], footprint[1]))
-    skew = np.abs(cos_rel[1] * sin_rel[1])
+    skew = np.abs(cos_rel * sin_rel)
     near = skew <= _SKEW
     if near.any():
         aligned = skew <= _ALIGNED
         if aligned.any():
-            area[aligned] = _aligned_overlap(g[3:5, :, aligned], centre[:, 0, aligned], cos_rel[1, aligned], sin_rel[1, aligned])
+            area[aligned] = _aligned_overlap(
+                g[3:5, :, aligned], cu[0, aligned], cv[0, aligned], cos_rel[aligned], sin_rel[aligned]
+            )
         near &= ~aligned
         if near.any():
             area[near] = _pair_intersection_points(g[:, 0, near].T, g[:, 1, near].T)
     return area
 
 
-def _aligned_overlap(size: np.ndarray, centre: np.ndarray, cos_rel: np.ndarray, sin_rel: np.ndarray) -> np.ndarray:
-    """(k,) exact overlap of footprints whose axes are parallel: size (l / w, box, k), centre (u / v,
-    k) b's centre in a's axes, (cos_rel, sin_rel) b's relative yaw (a multiple of pi/2 to rounding)."""
+def _aligned_overlap(size, cu, cv, cos_rel, sin_rel) -> np.ndarray:
+    """(k,) exact overlap of footprints whose axes are parallel: size (l / w, box, k), (cu, cv)
+    b's centre in a's axes, (cos_rel, sin_rel) b's relative yaw (a multiple of pi/2 to rounding)."""
     straight = np.abs(cos_rel) >= np.abs(sin_rel)
     eu = 0.5 * np.where(straight, size[0, 1], size[1, 1])  # b's half extents along a's axes
     ev = 0.5 * np.where(straight, size[1, 1], size[0, 1])
     hl, hw = 0.5 * size[0, 0], 0.5 * size[1, 0]
-    ou = np.minimum(hl, centre[0] + eu) - np.maximum(-hl, centre[0] - eu)
-    ov = np.minimum(hw, centre[1] + ev) - np.maximum(-hw, centre[1] - ev)
+    ou = np.minimum(hl, cu + eu) - np.maximum(-hl, cu - eu)
+    ov = np.minimum(hw, cv + ev) - np.maximum(-hw, cv - ev)
     return np.maximum(ou, 0.0) * np.maximum(ov, 0.0)
 
 
