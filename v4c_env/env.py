@@ -452,8 +452,9 @@ class V4CForecastEnv(gym.Env):
         out_type = np.zeros(c.max_map_polylines, np.int64)
         if len(points):
             maybe = np.flatnonzero(_norm(self._map_centre - ego_xy) - self._map_radius < c.map_radius_m)
-            dist = _norm(points[maybe] - ego_xy).min(axis=1)
-            keep = dist < c.map_radius_m
+            off = points[maybe] - ego_xy
+            dist = np.einsum("mpc,mpc->mp", off, off).min(axis=1)  # squared: one sqrt-free pass
+            keep = dist < c.map_radius_m**2
             near = maybe[keep][np.argsort(dist[keep], kind="stable")][: c.max_map_polylines]
             k = len(near)
             out_points[:k] = _to_ego(points[near], ego_xy, ego_yaw)
