@@ -723,7 +723,7 @@ class _BatchedBackend:
         self._bind()
 
     _VIEWS = ("meta", "table", "past", "flags", "ids", "cls", "tsu", "hits", "last_sweep", "x", "Pd",
-              "Pxv", "Pvx", "Pvv", "score_sum", "last_box")
+              "Pxv", "Pvx", "Pvv", "score_sum")
 
     def __getstate__(self) -> dict:
         # Views would be pickled (and deep-copied) as independent arrays; rebuild them instead.
@@ -737,7 +737,8 @@ class _BatchedBackend:
         n = self.n
         meta, table, past, flags = self._buffers
         self.meta, self.table, self.past, self.flags = meta[:, :n], table[:, :n], past[:n], flags[:n]
-        self.ids, self.cls, self.tsu, self.hits, self.last_sweep = self.meta
+        meta = self.meta
+        self.ids, self.cls, self.tsu, self.hits, self.last_sweep = meta[0], meta[1], meta[2], meta[3], meta[4]
         table = self.table
         self.x = table[_T_X]
         self.Pd = table[_T_PD]
@@ -745,7 +746,6 @@ class _BatchedBackend:
         self.Pvx = table[_T_PVX]
         self.Pvv = table[_T_PVV]
         self.score_sum = table[_T_SCORE]
-        self.last_box = table[_T_BOX]
 
     def _compact(self, keep_from: int, keep: np.ndarray) -> None:
         """Drop the tracks from `keep_from` on where `keep` (n - keep_from,) is False; the views are
@@ -775,9 +775,10 @@ class _BatchedBackend:
         # AB3DMOT's wrap after predict is the identity here.
         self.tsu += 1
 
-    def _update(self, rows: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Kalman update of tracks `rows` (k,) with observed boxes z (7, k) (box order, overwritten);
-        returns the updated boxes (7, k).
+    def _update(self, rows: np.ndarray, z: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Kalman update of tracks `rows` (k,) with observed boxes z (7, k) (box order, overwritten),
+        which also adds the detection scores (k,) and sets the last output boxes: one gather and one
+        scatter of the tracks' columns. Returns (previous last boxes, updated boxes), (7, k) each.
 
         filterpy's equations on the non-zero entries of P: with H = [I7 | 0] and a diagonal S, the
         gain K has one entry per observed row (K_d) and one per velocity row (K_v); every entry of
@@ -786,7 +787,8 @@ class _BatchedBackend:
         takes the reciprocal of S as filterpy does: the states and covariances come out
         bit-identical to filterpy's (which keeps exact IoU ties breaking alike).
         """
-        f = np.take(self.table[:_T_FILTER], rows, axis=1)  # (26, k); take, unlike [:, rows], gives C order
+        f = np.take(self.table, rows, axis=1)  # (34, k); take, unlike [:, rows], gives C order
+        previous = f[_T_BOX].copy()
         x = f[_T_X]
         # orientation_correction, less the wrap of the prediction: yaw is kept in [-pi, pi) by
         # births and updates, and the prediction does not move it.
@@ -827,8 +829,10 @@ class _BatchedBackend:
         Pxv[:] = (Mxx[:k3] * nKv + Mxv) + Kx * Kv
         Pd[:] = Mxx * A + Kd * Kd
         x[6] = wrap_angle(x[6])
-        self.table[:_T_FILTER, rows] = f
-        return x[:7]
+        f[_T_SCORE] += scores
+        f[_T_BOX] = x[:7]
+        self.table[:, rows] = f
+        return previous, f[_T_BOX]
 
     def step(self, boxes, class_ids, scores, sweep, timestamp):
         cfg = self.config
@@ -855,14 +859,12 @@ class _BatchedBackend:
             # Tracks in id order, so that the gap fills come out sorted.
             order = np.argsort(matched_trk)
             rows, matched_det = matched_trk[order], matched_det[order]
-            new_box = self._update(rows, boxes[matched_det].T)
+            previous, new_box = self._update(rows, boxes[matched_det].T, scores[matched_det])
             self.tsu[rows] = 0
             self.hits[rows] += 1
-            self.score_sum[rows] += scores[matched_det]
             if cfg.max_gap:
-                fills = self._fill_gaps(rows, new_box, sweep)
+                fills = self._fill_gaps(rows, previous, new_box, sweep)
             self.last_sweep[rows] = sweep
-            self.last_box[:, rows] = new_box
             self.past[rows, col] = new_box.T
             self.flags[rows, col] = _VALID
 
@@ -899,12 +901,13 @@ class _BatchedBackend:
         )
         return output, fills
 
-    def _fill_gaps(self, rows: np.ndarray, new_box: np.ndarray, sweep: int) -> "_GapFills | None":
-        """Interpolate the missed sweeps of tracks `rows` (k,), just updated to `new_box` (7, k), into
-        their history; returns the fills as flat rows."""
+    def _fill_gaps(self, rows: np.ndarray, last_box: np.ndarray, new_box: np.ndarray, sweep: int
+                   ) -> "_GapFills | None":
+        """Interpolate the missed sweeps of tracks `rows` (k,), just updated from `last_box` (7, k) to
+        `new_box` (7, k), into their history; returns the fills as flat rows."""
         cfg = self.config
-        gap = sweep - self.last_sweep[rows] - 1
-        sel = np.flatnonzero((gap >= 1) & (gap <= cfg.max_gap))
+        gap = (sweep - 1) - self.last_sweep[rows]
+        sel = np.nonzero((gap >= 1) & (gap <= cfg.max_gap))[0]
         if not sel.size:
             return None
         gap = gap[sel]
@@ -917,7 +920,7 @@ class _BatchedBackend:
         fraction = (steps - back) / steps
         entry = sel[entry]
         r = rows[entry]
-        start = self.last_box[:, r].T
+        start = last_box[:, entry].T
         end = new_box[:, entry].T
         filled = interpolate_boxes(start, end, fraction)
         ring_r, ring_c, ring_box = r, (sweep - back) % cfg.history, filled
