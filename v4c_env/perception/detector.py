@@ -348,8 +348,6 @@ def simulate_model(
     T, N = scene.num_sweeps, scene.num_tracks
     cls = scene.class_ids.astype(np.int64)
     r, points = geometry.range, geometry.points
-    # Range enters every error term as (r / 50 m) ** range_power.
-    far = (r / 50.0) ** config.range_power
     loc = config.effective_localization * model.localization_scale
     fp = config.effective_false_positives * model.false_positive_scale
     nl = config.noise_level
@@ -368,79 +366,90 @@ def simulate_model(
     latent = np.sqrt(share) * shared.miss_latent + np.sqrt(1.0 - share) * own
     detected = in_grid & (ndtr(latent) < p_detect)
 
+    # Every error process is drawn for every (sweep, track), which keeps the random stream fixed,
+    # but evaluated only where the model outputs a box: at (td, nd), sweep-major (np.nonzero's order).
+    td, nd = np.nonzero(detected)
+    box_cls = cls[nd]
+    box_points = points[td, nd]
+    # Range enters every error term as (r / 50 m) ** range_power.
+    far = (r[td, nd] / 50.0) ** config.range_power
+    sparse_grid = 1.0 / np.sqrt(1.0 + points)
+    sparse = sparse_grid[td, nd]
+
     # --- localisation -----------------------------------------------------------------------
-    sparse = 1.0 / np.sqrt(1.0 + points)
     sigma_c = loc * (
         config.centre_sigma_m + config.centre_sigma_per_50m * far + config.centre_sigma_sparse_m * sparse
     )
-    yaw_true = scene.boxes[..., 6]
+    box_e_centre = e_centre[td, nd]
+    yaw_true = scene.boxes[td, nd, 6]
     # Boxes are less certain along their length than across it.
-    along = 1.25 * sigma_c * e_centre[..., 0]
-    across = 0.7 * sigma_c * e_centre[..., 1]
+    along = 1.25 * sigma_c * box_e_centre[:, 0]
+    across = 0.7 * sigma_c * box_e_centre[:, 1]
     c, s = np.cos(yaw_true), np.sin(yaw_true)
-    centre = scene.boxes[..., :3].copy()
-    centre[..., 0] += c * along - s * across
-    centre[..., 1] += s * along + c * across
-    centre[..., 2] += 0.5 * sigma_c * e_centre[..., 2]
+    centre = scene.boxes[td, nd, :3]
+    centre[:, 0] += c * along - s * across
+    centre[:, 1] += s * along + c * across
+    centre[:, 2] += 0.5 * sigma_c * box_e_centre[:, 2]
     size_sigma = loc * config.size_sigma_log * (1.0 + far + sparse)
-    size = scene.boxes[..., 3:6] * np.exp(size_sigma[..., None] * e_size)
+    size = scene.boxes[td, nd, 3:6] * np.exp(size_sigma[:, None] * e_size[td, nd])
     sigma_yaw = (
         loc
         * (config.yaw_sigma_rad + config.yaw_sigma_per_50m * far + config.yaw_sigma_sparse_rad * sparse)
-        * CLASS_YAW_AMBIGUITY_BY_ID[cls][None, :]
+        * CLASS_YAW_AMBIGUITY_BY_ID[box_cls]
     )
     # Sparse objects show no clear front or back: flips start more often with fewer points.
-    flipped = _markov(rng, (T, N), config.yaw_flip_rate * nl * 4.0 * sparse, config.yaw_flip_exit)
-    yaw = wrap_angle(yaw_true + sigma_yaw * e_yaw + np.pi * flipped)
+    flipped = _markov(rng, (T, N), config.yaw_flip_rate * nl * 4.0 * sparse_grid, config.yaw_flip_exit)
+    yaw = wrap_angle(yaw_true + sigma_yaw * e_yaw[td, nd] + np.pi * flipped[td, nd])
 
     # --- classification ---------------------------------------------------------------------
     # Models trained on the same data confuse the same objects: a shared chain plus their own.
     own_rate = (1.0 - config.confusion_share) * _confusion_rate(config, cls)
-    confused = shared.confused | _markov(rng, (T, N), own_rate[None, :], config.confusion_exit)
+    confused_grid = shared.confused | _markov(rng, (T, N), own_rate[None, :], config.confusion_exit)
+    confused = confused_grid[td, nd]
     alternative = shared.alternative
-    label = np.where(confused, alternative[None, :], cls[None, :])
+    label = np.where(confused, alternative[nd], box_cls)
 
     # --- scores -----------------------------------------------------------------------------
-    error = np.sqrt(np.mean(e_centre**2, axis=-1))
+    score_noise = rng.standard_normal((T, N))
+    error = np.sqrt(np.mean(box_e_centre**2, axis=-1))
     score_logit = (
         config.score_logit_base
-        + config.score_visibility_gain * np.log1p(points)
+        + config.score_visibility_gain * np.log1p(box_points)
         - config.score_range_gain * far
         - config.score_error_gain * error
-        + 0.5 * CLASS_DETECTION_LOGIT_BY_ID[cls][None, :]
+        + 0.5 * CLASS_DETECTION_LOGIT_BY_ID[box_cls]
         - 0.5 * confused
         + model.score_bias
-        + config.score_noise * rng.standard_normal((T, N))
+        + config.score_noise * score_noise[td, nd]
     )
     score = expit(score_logit)
 
     # --- ghosts -----------------------------------------------------------------------------
-    p_ghost = np.clip(config.ghost_rate * fp * (1.0 + far), 0.0, 1.0)
-    ghost = detected & (rng.random((T, N)) < p_ghost)
+    ghost_u = rng.random((T, N))
     ghost_offset = rng.normal(0.0, config.ghost_offset_m, (T, N, 2))
     ghost_scale = rng.uniform(*config.ghost_score_factor, (T, N))
     ghost_same = rng.random((T, N)) < _GHOST_SAME_CLASS_PROB
     ghost_log_size = rng.normal(0.0, 0.1, (T, N, 3))
     ghost_flip = rng.random((T, N)) < 0.2
+    p_ghost = np.clip(config.ghost_rate * fp * (1.0 + far), 0.0, 1.0)
+    # The boxes with a ghost, as indices into the boxes and as (sweep, track).
+    g = np.flatnonzero(ghost_u[td, nd] < p_ghost)
+    tg, ng = td[g], nd[g]
+    ghost_centre = centre[g]
+    ghost_centre[:, :2] += ghost_offset[tg, ng]
+    ghost_boxes = np.concatenate(
+        [ghost_centre, size[g] * np.exp(ghost_log_size[tg, ng]), wrap_angle(yaw[g] + np.pi * ghost_flip[tg, ng])[:, None]],
+        axis=1,
+    )
+    ghost_labels = np.where(ghost_same[tg, ng], label[g], alternative[ng])
 
     clutter = _clutter(scene, config, model, rng, fp)
 
-    # (sweep, track) of the detections and of the ghosts, sweep-major (np.nonzero's order).
-    td, nd = np.nonzero(detected)
-    tg, ng = np.nonzero(ghost)
-    boxes = np.concatenate([centre[td, nd], size[td, nd], yaw[td, nd, None]], axis=1)
-    ghost_centre = centre[tg, ng]
-    ghost_centre[:, :2] += ghost_offset[tg, ng]
-    ghost_boxes = np.concatenate(
-        [ghost_centre, size[tg, ng] * np.exp(ghost_log_size[tg, ng]), wrap_angle(yaw[tg, ng] + np.pi * ghost_flip[tg, ng])[:, None]],
-        axis=1,
-    )
-    ghost_labels = np.where(ghost_same[tg, ng], label[tg, ng], alternative[ng])
     return RawDetections(
         np.concatenate([td, tg, clutter.sweep]),
-        np.concatenate([boxes, ghost_boxes, clutter.boxes]),
-        np.concatenate([label[td, nd], ghost_labels, clutter.class_ids]).astype(np.int16),
-        np.concatenate([score[td, nd], score[tg, ng] * ghost_scale[tg, ng], clutter.scores]),
+        np.concatenate([np.concatenate([centre, size, yaw[:, None]], axis=1), ghost_boxes, clutter.boxes]),
+        np.concatenate([label, ghost_labels, clutter.class_ids]).astype(np.int16),
+        np.concatenate([score, score[g] * ghost_scale[tg, ng], clutter.scores]),
         np.concatenate([nd, ng, clutter.gt_index]).astype(np.int32),
     )
 
@@ -487,7 +496,7 @@ def _draw_clutter_births(rng: np.random.Generator, count: int) -> tuple[np.ndarr
     """The random numbers of `count` new clutter objects, in their draw order (see `_clutter_objects`)."""
     return (
         rng.random(count),  # Chebyshev radius
-        rng.integers(0, 4, count),  # side of the square ring
+        rng.integers(0, 4, count, dtype=np.int64),  # side of the square ring (the default dtype, faster named)
         rng.uniform(-1.0, 1.0, count),  # position along the side
         rng.random(count),  # class: Generator.choice(p=...) draws exactly this uniform per object
         rng.normal(0.0, 0.15, (count, 3)),  # log size factors

@@ -142,8 +142,8 @@ def ensemble_sweeps(
         scores[ref_rows],
         gt_index[ref_rows].astype(np.int32),
     )
-    bounds = np.cumsum(np.bincount(sweep[ref_rows], minlength=num_sweeps))[:-1]
-    return list(zip(*(np.split(c, bounds) for c in columns)))
+    ends = np.cumsum(np.bincount(sweep[ref_rows], minlength=num_sweeps)).tolist()
+    return [tuple(c[a:b] for c in columns) for a, b in zip([0] + ends[:-1], ends)]
 
 
 def _close_pairs(
