@@ -376,17 +376,17 @@ def _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b, ordered=True, nu
         np.maximum.at(largest, groups_b, radius_b)
         reach = radius_a + largest[groups_a]
     if groups_a is not None:
-        x = np.concatenate((xa, xb))
-        low = x.min()
-        span = x.max() - low + 2.0 * reach.max() + 1.0
-        key_a = groups_a * span + (xa - low)
-        key_b = groups_b * span + (xb - low)
+        # Group g's keys lie within g span +- max |x|: more than any reach from the next group's.
+        span = 2.0 * (np.abs(np.concatenate((xa, xb))).max() + reach.max()) + 1.0
+        key_a = groups_a * span + xa
+        key_b = groups_b * span + xb
     else:
         key_a, key_b = xa, xb
     order_b = np.argsort(key_b, kind="stable")
     sorted_b = key_b[order_b]
-    # The margin absorbs the rounding of the shifted keys; the exact test below decides.
-    window = reach + 1e-6 * (1.0 + np.abs(key_a))
+    # The margin absorbs the rounding of the shifted keys (~1e-16 of them); the exact test below
+    # decides.
+    window = reach + 1e-9 * (1.0 + np.abs(key_a))
     lo = np.searchsorted(sorted_b, key_a - window, side="left")
     count = np.searchsorted(sorted_b, key_a + window, side="right") - lo
     # Candidate j of box i sits at sorted position lo[i] + j, i.e. at its flat index plus

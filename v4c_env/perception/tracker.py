@@ -240,7 +240,8 @@ class _GapFills:
 def wrap_angle(angle):
     """Angles in [-pi, pi), left bit-identical when already there (so repeated wrapping does not drift)."""
     angle = np.asarray(angle, dtype=np.float64)
-    if angle.size == 0 or (angle.min() >= -np.pi and angle.max() < np.pi):
+    # One reduction for the usual case (-pi itself takes the full path, which keeps it too).
+    if angle.size == 0 or np.abs(angle).max() < np.pi:
         return angle
     inside = (angle >= -np.pi) & (angle < np.pi)
     wrapped = (angle + np.pi) % (2.0 * np.pi) - np.pi
