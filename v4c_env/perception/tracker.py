@@ -23,12 +23,13 @@ Two backends give the same tracks:
 
 - `"filterpy"`, the reference: one `filterpy.kalman.KalmanFilter` per track and per-class lists, as
   the seed code does.
-- `"batched"` (the default, used by the environment): all tracks of a sweep in stacked numpy arrays,
-  predict and update vectorised over (n, 10, 10) covariances (the gain comes from the stacked
-  (n, 7, 7) innovation covariances, see `kalman_gain`), one IoU call over the same-class pairs whose
-  footprints can meet. Per-class association and a single greedy pass over all same-class pairs are
-  the same thing, since classes never compete for a detection. Outputs equal the reference's to
-  ~1e-13 (the tests hold them to 1e-9 on streams of hundreds of sweeps).
+- `"batched"` (the default, used by the environment): all tracks of a sweep in field-first numpy
+  tables, predict and update written out on the structurally non-zero entries of the covariances
+  (bit-identical to filterpy's dense products), one IoU call over the same-class pairs whose
+  footprints can meet, a greedy loop only over the pairs that compete. Per-class association and a
+  single greedy pass over all same-class pairs are the same thing, since classes never compete for
+  a detection. Outputs equal the reference's to ~1e-13 (the tests hold them to 1e-9 on streams of
+  hundreds of sweeps).
 
 Choices the seed code leaves open, fixed here so both backends agree: a detection's yaw is wrapped to
 [-pi, pi) when it starts a track; ties in IoU go to the lower detection index, then the older track;
