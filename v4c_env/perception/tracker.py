@@ -347,20 +347,18 @@ def _greedy_few(iou: np.ndarray, det_index: np.ndarray, trk_index: np.ndarray) -
     and blocks no other pair; most of a sweep's pairs are such (an object and its track), so only
     the few others need the order.
     """
-    alone = (np.bincount(det_index)[det_index] == 1) & (np.bincount(trk_index)[trk_index] == 1)
-    if alone.all():
+    taken = (np.bincount(det_index)[det_index] == 1) & (np.bincount(trk_index)[trk_index] == 1)
+    if taken.all():
         return det_index, trk_index
-    contested = ~alone
-    det, trk = det_index[contested], trk_index[contested]
-    order = np.lexsort((trk, det, -iou[contested]))
+    contested = np.nonzero(~taken)[0]
+    order = contested[np.lexsort((trk_index[contested], det_index[contested], -iou[contested]))]
     taken_d, taken_t = set(), set()
-    take = []
-    for i, d, t in zip(order.tolist(), det[order].tolist(), trk[order].tolist()):
+    for i, d, t in zip(order.tolist(), det_index[order].tolist(), trk_index[order].tolist()):
         if d not in taken_d and t not in taken_t:
             taken_d.add(d)
             taken_t.add(t)
-            take.append(i)
-    return np.concatenate([det_index[alone], det[take]]), np.concatenate([trk_index[alone], trk[take]])
+            taken[i] = True
+    return det_index[taken], trk_index[taken]
 
 
 def _first_occurrence(values: np.ndarray, size: int) -> np.ndarray:
