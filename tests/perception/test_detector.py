@@ -21,6 +21,8 @@ from v4c_env.perception.detector import (
     _Geometry,
     _ar1,
     _markov,
+    _side_of_ring,
+    _uniform,
     detect_scene,
     detection_probability,
     oracle_detections,
@@ -647,3 +649,24 @@ def test_close_pairs_are_the_same_group_pairs_within_the_radius(seed, n, num_gro
     want = {(a, b) for a, b in zip(*np.nonzero((dist <= 1.0) & (group[:, None] == group[None]))) if a < b}
     assert set(zip(i.tolist(), j.tolist())) == want and len(i) == len(want)
     np.testing.assert_array_equal(d, dist[i, j])
+
+
+def test_uniform_from_random_draws_is_generator_uniform():
+    """Clutter uniforms are drawn with `random()` and mapped by `_uniform`: the numbers
+    Generator.uniform gives for the same draws."""
+    for seed in range(20):
+        a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+        for low, high in ((-1.0, 1.0), (-np.pi, np.pi), (0.3, 0.8)):
+            np.testing.assert_array_equal(_uniform(b.random(25), low, high), a.uniform(low, high, 25))
+        assert a.random() == b.random()
+
+
+def test_side_of_ring_from_float32_draws_is_generator_integers():
+    """The clutter's ring side comes from a float32 uniform through `_side_of_ring`: the numbers
+    Generator.integers(0, 4) gives, also when 32-bit draws interleave with 64-bit ones (the bit
+    generator keeps half of a 64-bit draw for the next 32-bit one)."""
+    a, b = np.random.default_rng(7), np.random.default_rng(7)
+    for count in [1, 2, 3, 5, 1, 8, 13, 1, 1, 4] * 20:
+        np.testing.assert_array_equal(_side_of_ring(b.random(count, dtype=np.float32)), a.integers(0, 4, count))
+        np.testing.assert_array_equal(b.random(count), a.random(count))
+    assert a.random() == b.random()

@@ -181,7 +181,7 @@ class RawDetections(NamedTuple):
     """One simulated detector's boxes of all sweeps of a scene, before ensembling.
 
     The rows of one sweep are in the model's output order (true detections by track, then ghosts
-    by track, then clutter by age), but the rows are not sorted by sweep.
+    by track, then clutter oldest first), but the rows are not sorted by sweep.
 
     Attributes:
         sweep: (K,) int, the sweep of each box.
@@ -286,18 +286,18 @@ def _markov(rng: np.random.Generator, shape: tuple, p_on: np.ndarray, p_off: flo
     # A step is state[t] = (u[t] >= p_off) if state[t - 1] else (u[t] < p_on[t]). Where the two
     # tests agree, the new state is their answer whatever the old one was (a reset); where only the
     # second holds, the state flips; otherwise it stays. So each state is its last reset's value,
-    # flipped once per flip since, which needs no loop over time.
+    # flipped once per flip since, which needs no loop over time: with parity[t] the parity of the
+    # flips up to t, state[t] = value[l] ^ parity[l] ^ parity[t] for the last reset l <= t.
     stay_on = u >= p_off
     switch_on = u < p_on
     reset = stay_on == switch_on
     reset[0] = True
     value = stay_on.copy()
     value[0] = u[0] < stationary
-    flips = np.cumsum(switch_on & ~stay_on, axis=0)
-    steps = np.arange(shape[0]).reshape((-1,) + (1,) * (len(shape) - 1))
+    parity = np.logical_xor.accumulate(switch_on & ~stay_on, axis=0)
+    steps = np.arange(shape[0], dtype=np.int32).reshape((-1,) + (1,) * (len(shape) - 1))
     last_reset = np.maximum.accumulate(np.where(reset, steps, 0), axis=0)
-    flips_since = flips - np.take_along_axis(flips, last_reset, axis=0)
-    return np.take_along_axis(value, last_reset, axis=0) ^ (flips_since % 2 == 1)
+    return np.take_along_axis(value ^ parity, last_reset, axis=0) ^ parity
 
 
 def detection_probability(
@@ -468,7 +468,7 @@ def _clutter(
     births: list[tuple[int, tuple]] = []
     alive = np.zeros(0, dtype=np.int64)  # the live objects, by birth order
     num_born = 0
-    live, shown, jitter, score_noise = [], [], [], []
+    live, shown_u, jitter, score_noise = [], [], [], []
     for t in range(T):
         if len(alive):
             alive = alive[rng.random(len(alive)) >= death]
@@ -478,12 +478,12 @@ def _clutter(
             alive = np.concatenate([alive, np.arange(num_born, num_born + count)])
             num_born += count
         live.append(alive)
-        shown.append(rng.random(len(alive)) < _CLUTTER_EMISSION_PROB)
+        shown_u.append(rng.random(len(alive)))
         jitter.append(rng.normal(0.0, 0.1, (len(alive), 2)))
         score_noise.append(rng.standard_normal(len(alive)))
 
     objects, classes, logits = _clutter_objects(scene, config, model, births)
-    shown_rows = np.concatenate(shown)
+    shown_rows = np.concatenate(shown_u) < _CLUTTER_EMISSION_PROB
     ids = np.concatenate(live)[shown_rows]
     boxes = objects[ids]
     boxes[:, :2] += np.concatenate(jitter)[shown_rows]
@@ -493,16 +493,20 @@ def _clutter(
 
 
 def _draw_clutter_births(rng: np.random.Generator, count: int) -> tuple[np.ndarray, ...]:
-    """The random numbers of `count` new clutter objects, in their draw order (see `_clutter_objects`)."""
-    return (
-        rng.random(count),  # Chebyshev radius
-        rng.integers(0, 4, count, dtype=np.int64),  # side of the square ring (the default dtype, faster named)
-        rng.uniform(-1.0, 1.0, count),  # position along the side
-        rng.random(count),  # class: Generator.choice(p=...) draws exactly this uniform per object
-        rng.normal(0.0, 0.15, (count, 3)),  # log size factors
-        rng.uniform(-np.pi, np.pi, count),  # yaw
-        rng.standard_normal(count),  # score logit
-    )
+    """The random numbers of `count` new clutter objects, in their draw order (see `_clutter_objects`).
+
+    Uniforms on [low, high) are drawn as `random()` and mapped later, which is how
+    Generator.uniform makes them (low + (high - low) * random()): the along-side position and the
+    class, adjacent in the stream, then come from one call. The side is drawn as a float32 uniform
+    (see `_side_of_ring`), which costs a fraction of Generator.integers's overhead.
+    """
+    radius = rng.random(count)  # Chebyshev radius
+    side_u = rng.random(count, dtype=np.float32)  # side of the square ring
+    along, class_u = rng.random((2, count))  # position along the side; class (as Generator.choice(p=...) draws it)
+    log_size = rng.normal(0.0, 0.15, (count, 3))
+    yaw_u = rng.random(count)
+    logit_noise = rng.standard_normal(count)
+    return radius, side_u, along, class_u, log_size, yaw_u, logit_noise
 
 
 def _clutter_objects(
@@ -512,9 +516,12 @@ def _clutter_objects(
     `births`: (sweep, `_draw_clutter_births` draws) in birth order."""
     if not births:
         return np.zeros((0, 7)), np.zeros(0, dtype=np.int64), np.zeros(0)
-    radius, side, along, class_u, log_size, yaw, logit_noise = (
+    radius, side_u, along_u, class_u, log_size, yaw_u, logit_noise = (
         np.concatenate(column) for column in zip(*(draws for _, draws in births))
     )
+    side = _side_of_ring(side_u)
+    along = _uniform(along_u, -1.0, 1.0)
+    yaw = _uniform(yaw_u, -np.pi, np.pi)
     xy_ego = _clutter_positions(radius, side, along, model.range_m, config.clutter_range_power)
     near = np.linalg.norm(xy_ego, axis=1) < _CLUTTER_MIN_RANGE_M
     xy_ego[near] = np.sign(xy_ego[near] + 1e-9) * _CLUTTER_MIN_RANGE_M
@@ -531,6 +538,18 @@ def _clutter_objects(
         start = rows.stop
     boxes = np.concatenate([xyz, size, yaw[:, None]], axis=1)
     return boxes, cls, config.clutter_score_logit + 0.7 * logit_noise
+
+
+def _uniform(u: np.ndarray, low: float, high: float) -> np.ndarray:
+    """Uniforms on [low, high) from `random()` draws `u`, with Generator.uniform's arithmetic."""
+    return low + (high - low) * u
+
+
+def _side_of_ring(u: np.ndarray) -> np.ndarray:
+    """int64 in 0..3 from float32 `random()` draws: what Generator.integers(0, 4) gives for the
+    same 32-bit draws (both keep their top bits: Lemire's method for a power of 2 the top 2,
+    a float32 uniform the top 24, exactly, so 4 * u truncates to the top 2)."""
+    return (u * 4).astype(np.int64)
 
 
 def _clutter_positions(

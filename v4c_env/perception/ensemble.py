@@ -8,6 +8,10 @@ farther than the radius from every reference survive as duplicates, as in the se
 
 Orientation is averaged as a score-weighted circular mean, so that a box flipped by pi in a minority
 of models does not pull the heading to a right angle; the merged box keeps its reference's score.
+
+`ensemble` merges one sweep; `ensemble_sweeps` merges every sweep of a scene in one vectorised
+pass with the same result, bit for bit (the detector's path); `close_pairs` finds the same-group
+pairs within a radius for both, and for the detector's crowd count.
 """
 
 from __future__ import annotations
