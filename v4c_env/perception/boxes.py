@@ -173,6 +173,7 @@ def _point_matrix() -> np.ndarray:
 
 
 _POINTS = _point_matrix()
+_LOW_HIGH = np.array([-1.0, 1.0])[:, None, None, None]  # a slab's ends: centre -+ half size
 
 
 def _stacked_intersection_kernel(g: np.ndarray) -> np.ndarray:
@@ -203,9 +204,10 @@ def _stacked_intersection_kernel(g: np.ndarray) -> np.ndarray:
     sin_rel = ca * sb - sa * cb
     dx = g[0, 1] - g[0, 0]  # the difference first: city coordinates reach 1e4 m
     dy = g[1, 1] - g[1, 0]
-    # b's centre minus a's along box k's length (cu[k]) and width (cv[k]) axes.
-    cu = dx * c + dy * s
-    cv = dy * c - dx * s
+    # b's centre minus a's along box k's length (centre[0, k]) and width (centre[1, k]) axes.
+    centre = np.empty((2, 2, p))
+    np.add(dx * c, dy * s, out=centre[0])
+    np.subtract(dy * c, dx * s, out=centre[1])
     # Each box in the other's axes: a's turned by -rel (into b's), b's by +rel (into a's), both
     # about a's centre, so that Green's sum has one origin.
     turn = np.empty((2, p))
@@ -217,25 +219,21 @@ def _stacked_intersection_kernel(g: np.ndarray) -> np.ndarray:
     np.multiply(turn, g[3], out=basis[2])
     np.multiply(cos_rel, g[4], out=basis[3])
     basis[4:, 0] = 0.0
-    basis[4, 1] = cu[0]
-    basis[5, 1] = cv[0]
+    basis[4:, 1] = centre[:, 0]
     # Each entry is a sum of at most two exact products (the matrix holds 0, +-1/2, +-1): the
     # same value whatever the BLAS's order.
     points = (_POINTS @ basis.reshape(6, 2 * p)).reshape(2, 8, 2, p)  # (u / v, 8, box, P)
     start, step = points[:, :4], points[:, 4:]
-    # The clipping box's slabs about a's centre: b's, centred at (cu[1], cv[1]) in b's axes, clip
-    # a's edges; a's, centred at 0, clip b's.
+    # The clipping box's slabs about a's centre: b's, centred at centre[:, 1] in b's axes, clip
+    # a's edges; a's, centred at 0, clip b's. Both ends at once: (low / high, u / v, 1, box, P).
     half = 0.5 * g[3:5, ::-1]  # (l / w, box, P): the clipping box's half sizes
     middle = np.zeros((2, 2, p))
-    middle[0, 0] = cu[1]
-    middle[1, 0] = cv[1]
-    low = (middle - half)[:, None]
-    high = (middle + half)[:, None]
+    middle[:, 0] = centre[:, 1]
+    bounds = (middle + _LOW_HIGH * half)[:, :, None]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # aligned pairs, replaced below
-        t_low = (low - start) / step  # (u / v, 4 edges, box, P)
-        t_high = (high - start) / step
-    enter = np.minimum(t_low, t_high)
-    leave = np.maximum(t_low, t_high)
+        t = (bounds - start) / step  # (low / high, u / v, 4 edges, box, P)
+    enter = np.minimum(t[0], t[1])
+    leave = np.maximum(t[0], t[1])
     t0 = np.maximum(enter[0], enter[1])
     t1 = np.minimum(leave[0], leave[1])
     np.maximum(t0, 0.0, out=t0)
@@ -256,7 +254,7 @@ def _stacked_intersection_kernel(g: np.ndarray) -> np.ndarray:
         aligned = skew <= _ALIGNED
         if aligned.any():
             area[aligned] = _aligned_overlap(
-                g[3:5, :, aligned], cu[0, aligned], cv[0, aligned], cos_rel[aligned], sin_rel[aligned]
+                g[3:5, :, aligned], centre[0, 0, aligned], centre[1, 0, aligned], cos_rel[aligned], sin_rel[aligned]
             )
         near &= ~aligned
         if near.any():
