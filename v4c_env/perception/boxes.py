@@ -380,17 +380,17 @@ def _sorted_pairs(a, b, radius_a, radius_b, groups_a, groups_b, ordered=True, nu
         key_b = groups_b * span + xb
     else:
         key_a, key_b = xa, xb
-    order_b = np.argsort(key_b, kind="stable")
+    order_b = key_b.argsort(kind="stable")
     sorted_b = key_b[order_b]
     # The margin absorbs the rounding of the shifted keys (~1e-16 of them); the exact test below
     # decides.
     window = reach + 1e-9 * (1.0 + np.abs(key_a))
-    lo = np.searchsorted(sorted_b, key_a - window, side="left")
-    count = np.searchsorted(sorted_b, key_a + window, side="right") - lo
+    lo = sorted_b.searchsorted(key_a - window, side="left")
+    count = sorted_b.searchsorted(key_a + window, side="right") - lo
     # Candidate j of box i sits at sorted position lo[i] + j, i.e. at its flat index plus
     # lo[i] - (number of candidates before box i).
-    ia = np.repeat(np.arange(n), count)
-    ib = order_b[np.arange(ia.size) + np.repeat(lo - (np.cumsum(count) - count), count)]
+    ia = np.arange(n).repeat(count)
+    ib = order_b[np.arange(ia.size) + (lo - (count.cumsum() - count)).repeat(count)]
     dx = xa[ia] - xb[ib]
     dy = ya[ia] - yb[ib]
     rr = radius_a[ia] + radius_b[ib]

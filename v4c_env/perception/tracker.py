@@ -350,7 +350,7 @@ def _greedy_few(iou: np.ndarray, det_index: np.ndarray, trk_index: np.ndarray) -
     taken = (np.bincount(det_index)[det_index] == 1) & (np.bincount(trk_index)[trk_index] == 1)
     if taken.all():
         return det_index, trk_index
-    contested = np.nonzero(~taken)[0]
+    contested = (~taken).nonzero()[0]
     order = contested[np.lexsort((trk_index[contested], det_index[contested], -iou[contested]))]
     taken_d, taken_t = set(), set()
     for i, d, t in zip(order.tolist(), det_index[order].tolist(), trk_index[order].tolist()):
@@ -750,7 +750,7 @@ class _BatchedBackend:
     def _compact(self, keep_from: int, keep: np.ndarray) -> None:
         """Drop the tracks from `keep_from` on where `keep` (n - keep_from,) is False; the views are
         stale until `_bind`."""
-        n = keep_from + int(np.count_nonzero(keep))
+        n = keep_from + int(keep.sum())
         meta, table, past, flags = self._buffers
         for buf in (meta, table):
             buf[:, keep_from:n] = buf[:, keep_from : self.n][:, keep]
@@ -787,7 +787,7 @@ class _BatchedBackend:
         takes the reciprocal of S as filterpy does: the states and covariances come out
         bit-identical to filterpy's (which keeps exact IoU ties breaking alike).
         """
-        f = np.take(self.table, rows, axis=1)  # (34, k); take, unlike [:, rows], gives C order
+        f = self.table.take(rows, axis=1)  # (34, k); take, unlike [:, rows], gives C order
         previous = f[_T_BOX].copy()
         x = f[_T_X]
         # orientation_correction, less the wrap of the prediction: yaw is kept in [-pi, pi) by
@@ -857,7 +857,7 @@ class _BatchedBackend:
         fills = None
         if matched_trk.size:
             # Tracks in id order, so that the gap fills come out sorted.
-            order = np.argsort(matched_trk)
+            order = matched_trk.argsort()
             rows, matched_det = matched_trk[order], matched_det[order]
             previous, new_box = self._update(rows, boxes[matched_det].T, scores[matched_det])
             self.tsu[rows] = 0
@@ -874,17 +874,17 @@ class _BatchedBackend:
         if resized:
             # Tracks before the first dead one stay put; short-lived tracks (false positives) are
             # the newest, so the compaction usually moves only a few.
-            first = int(np.argmax(dead))
+            first = int(dead.argmax())
             self._compact(first, ~dead[first:])
         if m > matched_det.size:
             free = np.ones(m, dtype=bool)
             free[matched_det] = False
-            self._birth(np.nonzero(free)[0], boxes, class_ids, scores, sweep, col)
+            self._birth(free.nonzero()[0], boxes, class_ids, scores, sweep, col)
             resized = True
         if resized:
             self._bind()
 
-        out = np.nonzero(self.tsu == 0)[0]  # updated or born now; in id order already
+        out = (self.tsu == 0).nonzero()[0]  # updated or born now; in id order already
         hits = self.hits[out]
         velocities = np.empty((out.size, 3))
         np.multiply(self.x[7:, out].T, cfg.sweep_hz, out=velocities)
@@ -907,14 +907,14 @@ class _BatchedBackend:
         `new_box` (7, k), into their history; returns the fills as flat rows."""
         cfg = self.config
         gap = (sweep - 1) - self.last_sweep[rows]
-        sel = np.nonzero((gap >= 1) & (gap <= cfg.max_gap))[0]
+        sel = ((gap >= 1) & (gap <= cfg.max_gap)).nonzero()[0]
         if not sel.size:
             return None
         gap = gap[sel]
         # One entry per (track, missed sweep `back` sweeps ago): row-major over (back, descending;
         # track), the entries come out sorted by (sweep, id) as `rows` is in id order.
         backs = np.arange(gap.max(), 0, -1)
-        which, entry = np.nonzero(gap >= backs[:, None])
+        which, entry = (gap >= backs[:, None]).nonzero()
         back = backs[which]
         steps = gap[entry] + 1  # sweeps from the last box before the gap to the new one
         fraction = (steps - back) / steps
