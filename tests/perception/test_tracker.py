@@ -106,8 +106,8 @@ def stream_from_scene(scene, seed: int) -> list[Detections]:
     return out
 
 
-def assert_same_tracks(stream, check_every: int = 25):
-    fast, ref = Tracker(backend="batched"), Tracker(backend="filterpy")
+def assert_same_tracks(stream, check_every: int = 25, config: TrackerConfig | None = None):
+    fast, ref = Tracker(config, backend="batched"), Tracker(config, backend="filterpy")
     for i, d in enumerate(stream):
         a, b = fast.step(d), ref.step(d)
         np.testing.assert_array_equal(a.track_ids, b.track_ids, err_msg=f"sweep {i}")
@@ -146,6 +146,18 @@ def test_backends_identical_on_long_random_stream():
 
 def test_backends_identical_on_benchmark_stream():
     assert_same_tracks(detection_stream(num_sweeps=150, seed=1))
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        TrackerConfig(max_gap=1),  # gaps longer than max_gap are not filled
+        TrackerConfig(max_age=5, max_gap=4, history=3),  # fills older than the history ring
+        TrackerConfig(max_age=5, max_gap=3, history=8),  # gaps of 1..3 sweeps, one short of max_age
+    ],
+)
+def test_backends_identical_with_other_gap_and_history_settings(config):
+    assert_same_tracks(random_stream(seed=5, num_sweeps=120), check_every=10, config=config)
 
 
 def test_backends_identical_on_real_av2_streams(av2_scenes):

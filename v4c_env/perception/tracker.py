@@ -907,7 +907,10 @@ class _BatchedBackend:
         `new_box` (7, k), into their history; returns the fills as flat rows."""
         cfg = self.config
         gap = (sweep - 1) - self.last_sweep[rows]
-        sel = ((gap >= 1) & (gap <= cfg.max_gap)).nonzero()[0]
+        fill = gap >= 1
+        if cfg.max_gap < cfg.max_age - 1:  # a live track has missed at most max_age - 1 sweeps
+            fill &= gap <= cfg.max_gap
+        sel = fill.nonzero()[0]
         if not sel.size:
             return None
         gap = gap[sel]
@@ -924,8 +927,8 @@ class _BatchedBackend:
         end = new_box[:, entry].T
         filled = interpolate_boxes(start, end, fraction)
         ring_r, ring_c, ring_box = r, (sweep - back) % cfg.history, filled
-        inside = back < cfg.history  # older sweeps have left the history ring
-        if not inside.all():
+        if cfg.max_gap >= cfg.history:  # the oldest fills may have left the history ring
+            inside = back < cfg.history
             ring_r, ring_c, ring_box = ring_r[inside], ring_c[inside], ring_box[inside]
         self.past[ring_r, ring_c] = ring_box
         self.flags[ring_r, ring_c] = _VALID | _INTERP
