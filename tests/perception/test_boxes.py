@@ -251,3 +251,19 @@ def test_aligned_and_nearly_aligned_pairs_match_shapely(a, fx, fy, skew, turn, o
     a, b = shifted(a, off), shifted(b, off)
     assert bev_intersection_area(a[None], b[None])[0, 0] == pytest.approx(shapely_area(a, b), abs=TOL)
     assert iou_3d(a[None], b[None])[0, 0] == pytest.approx(shapely_iou_3d(a, b), abs=TOL)
+
+
+def test_pair_values_do_not_depend_on_the_batch():
+    # The tracker's two backends call the kernel on different batches of the same pairs (all
+    # candidates of a sweep vs. one class at a time); exact IoU ties must break alike.
+    rng = np.random.default_rng(3)
+    n = 200
+    a = np.column_stack([rng.uniform(4000, 4010, (n, 2)), rng.uniform(-1, 1, n), rng.uniform(0.3, 6, (n, 2)),
+                         rng.uniform(0.5, 3, n), rng.uniform(-np.pi, np.pi, n)])
+    b = a + rng.normal(0.0, 0.5, (n, 7))
+    b[:, 3:6] = np.abs(b[:, 3:6]) + 0.1
+    b[:20, 6] = a[:20, 6]  # aligned and nearly aligned pairs too
+    b[20:40, 6] = a[20:40, 6] + 3e-7
+    batch = paired_iou_3d(a, b)
+    single = np.array([paired_iou_3d(a[i : i + 1], b[i : i + 1])[0] for i in range(n)])
+    np.testing.assert_array_equal(batch, single)
