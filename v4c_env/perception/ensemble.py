@@ -97,6 +97,8 @@ def ensemble_sweeps(
     if not (np.isfinite(radius_m) and radius_m > 0):
         raise ValueError(f"ensemble: radius_m must be > 0, got {radius_m!r}")
 
+    # Sweeps as 16-bit keys where they fit: numpy's stable sort of those is a radix sort, faster.
+    sweep = sweep.astype(np.int16 if num_sweeps <= np.iinfo(np.int16).max else np.int64)
     # Rank by sweep, class, then decreasing score (stable: equal scores keep the input order).
     # Within a sweep this is the rank order of a single-sweep call, so every sum below adds the
     # same numbers in the same order as one call per sweep would.
@@ -184,7 +186,10 @@ def close_pairs(xy: np.ndarray, group: np.ndarray, radius_m: float) -> tuple[np.
     span = np.ptp(x) + 2.0 * radius_m + 1.0
     shifted = np.column_stack([(x - x.min()) + group * span, xy[:, 1]])
     slack = 1e-9 * (np.abs(shifted).max() + radius_m)
-    pairs = cKDTree(shifted).query_pairs(r=radius_m + slack, p=2.0, output_type="ndarray")
+    # A sliding-midpoint tree without shrunk nodes builds faster and, on these small clusters,
+    # answers as fast; the pairs found do not depend on the tree's shape.
+    tree = cKDTree(shifted, balanced_tree=False, compact_nodes=False)
+    pairs = tree.query_pairs(r=radius_m + slack, p=2.0, output_type="ndarray")
     i, j = pairs[:, 0], pairs[:, 1]
     distance = np.linalg.norm(xy[i] - xy[j], axis=1)
     keep = (distance <= radius_m) & (group[i] == group[j])
