@@ -284,7 +284,14 @@ class V4CForecastEnv(gym.Env):
         if self.config.include_map and self._map_of is not scene.map:
             self._map, self._map_of = self._scene_map(scene), scene.map
             self._map_centre, self._map_radius = self._map_bounds(self._map[0])
-        self._gt_xy = np.where(scene.valid[..., None], scene.boxes[..., :2], 0.0)
+        # Track-major ground truth padded by history_steps - 1 sweeps before and FUTURE_10HZ after,
+        # so that a step's past and future windows are plain slices.
+        pad = self.config.history_steps - 1
+        n, t = scene.num_tracks, scene.num_sweeps
+        self._gt_xy = np.zeros((n, pad + t + FUTURE_10HZ, 2))
+        self._gt_valid = np.zeros((n, pad + t + FUTURE_10HZ), bool)
+        self._gt_xy[:, pad : pad + t] = np.where(scene.valid[..., None], scene.boxes[..., :2], 0.0).transpose(1, 0, 2)
+        self._gt_valid[:, pad : pad + t] = scene.valid.T
         self._tracker.reset()
         self._sweep = -1
         self._frame = 0
@@ -476,15 +483,10 @@ class V4CForecastEnv(gym.Env):
             "overflow": self._overflow,
         }
         scene = self._scene
-        lo = sweep - h + 1
-        gt_sweeps = np.arange(lo, sweep + 1)
-        ok = gt_sweeps >= 0
-        gt_xy = np.zeros((scene.num_tracks, h, 2))
-        gt_valid = np.zeros((scene.num_tracks, h), bool)
-        gt_xy[:, ok] = self._gt_xy[gt_sweeps[ok]].transpose(1, 0, 2)
-        gt_valid[:, ok] = scene.valid[gt_sweeps[ok]].T
         # Targets are the protocol's objects: annotated and seen by the LiDAR now.
         candidates = np.flatnonzero(scene.valid[sweep] & (scene.visibility[sweep] > 0))
+        gt_xy = self._gt_xy[candidates, sweep : sweep + h]  # padded: index sweep + pad is now
+        gt_valid = self._gt_valid[candidates, sweep : sweep + h]
 
         future, future_mask, f10, f10_mask = self._gt_futures(candidates)
         ego_xy, ego_yaw = self._ego_pose(sweep)
@@ -492,7 +494,7 @@ class V4CForecastEnv(gym.Env):
         f10 = _to_ego(f10, ego_xy, ego_yaw) * f10_mask[..., None]
         targets = {}
         by_distance = {
-            over: distances(self._slot_past_xy, self._slot_past_valid, gt_xy[candidates], gt_valid[candidates], over,
+            over: distances(self._slot_past_xy, self._slot_past_valid, gt_xy, gt_valid, over,
                             max_m=c.matching_threshold_m)  # fmt: skip
             for over in ("t0", "past")
         }
@@ -520,19 +522,13 @@ class V4CForecastEnv(gym.Env):
         boxes of the next 30 sweeps, stopping at the first sweep without one; boxes the LiDAR misses
         for a moment (occluded, still annotated) are kept, as they are where the object really is.
         """
-        scene = self._scene
         sweep = self._sweep
-        n = len(tracks)
         f = sweep // FRAME_STRIDE
         future = self._frames.future_xy[f, tracks]
         future_mask = self._frames.future_mask[f, tracks]
-        later = sweep + 1 + np.arange(FUTURE_10HZ)
-        inside = later < scene.num_sweeps
-        f10 = np.zeros((n, FUTURE_10HZ, 2))
-        f10_mask = np.zeros((n, FUTURE_10HZ), bool)
-        f10[:, inside] = self._gt_xy[later[inside]][:, tracks].transpose(1, 0, 2)
-        f10_mask[:, inside] = scene.valid[later[inside]][:, tracks].T
-        f10_mask = np.cumprod(f10_mask, axis=1).astype(bool)
+        later = slice(sweep + self.config.history_steps, sweep + self.config.history_steps + FUTURE_10HZ)
+        f10 = self._gt_xy[tracks, later]
+        f10_mask = np.logical_and.accumulate(self._gt_valid[tracks, later], axis=1)
         return future, future_mask, f10, f10_mask
 
     # ------------------------------------------------------------------ action and reward
