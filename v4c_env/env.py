@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -605,14 +604,17 @@ class V4CForecastEnv(gym.Env):
 
 def _headline(result) -> dict:
     """mAP_F, non-linear mAP_F, ADE, FDE: the nanmeans over cells of ForecastingResult.summary."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # no ground truth: NaN, as the summary
-        return {
-            "mAP_F": float(np.nanmean(result.map_f)),
-            "non_linear_mAP_F": float(np.nanmean(result.map_f[PROFILES.index("non-linear")])),
-            "ADE": float(np.nanmean(result.ade)),
-            "FDE": float(np.nanmean(result.fde)),
-        }
+    return {
+        "mAP_F": _nanmean(result.map_f),
+        "non_linear_mAP_F": _nanmean(result.map_f[PROFILES.index("non-linear")]),
+        "ADE": _nanmean(result.ade),
+        "FDE": _nanmean(result.fde),
+    }
+
+
+def _nanmean(x: np.ndarray) -> float:
+    """np.nanmean, NaN without a warning when every cell is NaN (no ground truth)."""
+    return float(np.nanmean(x)) if not np.isnan(x).all() else float("nan")
 
 
 def _empty_targets(max_tracks: int) -> dict:

@@ -793,15 +793,11 @@ def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m,
     if compat == "av2":
         # The official round(np.mean(list of 4 APs), 3) per cell; np.mean over the last axis and
         # np.round give the same bits row by row (tested), NaN where there is no ground truth.
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            map_f = np.round(np.mean(ap, axis=-1), NUM_DECIMALS)
+        map_f = np.round(np.mean(ap, axis=-1), NUM_DECIMALS)
         ade = np.round(ade, NUM_DECIMALS)
         fde = np.round(fde, NUM_DECIMALS)
     else:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            map_f = np.mean(ap, axis=-1)
+        map_f = np.mean(ap, axis=-1)
     return ForecastingResult(map_f=map_f, ade=ade, fde=fde, ap=ap, num_gt=num_gt, compat=compat)
 
 
