@@ -1,0 +1,83 @@
+"""From the decoder's Q queries to the env's K modes: endpoint NMS, then Valeo4Cast's post-processing.
+
+Valeo4Cast replaces the least probable mode with a stationary future at score 1, and predicts only the
+static mode (probability 1) for the always-static classes. A false positive counts in the motion
+profile of its top-scored mode, so this moves false positives into the static cohort, where the many
+parked and standing objects make them cheap (+8.4 mAP_f in the paper).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from v4c_env.taxonomy import ALWAYS_STATIC_MASK
+
+
+def endpoint_nms(trajectories: np.ndarray, scores: np.ndarray, valid: np.ndarray, num_modes: int,
+                 threshold_m: float = 2.5) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Greedy NMS on endpoints: take the best-scored query, drop those whose endpoint is within
+    threshold_m of it, repeat until num_modes are taken. When fewer survive, the best of the dropped
+    queries fill the rest; an agent with fewer valid queries than num_modes repeats its best one.
+
+    Args:
+        trajectories: (n, Q, T, 2); scores: (n, Q) probabilities; valid: (n, Q) bool, one valid per row.
+
+    Returns:
+        (n, K, T, 2) trajectories and (n, K) scores, K = num_modes, best first.
+    """
+    n, q = scores.shape
+    if trajectories.shape[:2] != (n, q) or valid.shape != (n, q):
+        raise ValueError(f"shapes disagree: trajectories {trajectories.shape}, scores {scores.shape}, valid {valid.shape}")
+    if n and not valid.any(1).all():
+        raise ValueError("every agent needs at least one valid query")
+    if not isinstance(num_modes, (int, np.integer)) or num_modes < 1:
+        raise ValueError(f"num_modes must be an integer >= 1, got {num_modes!r}")
+    if not threshold_m >= 0:
+        raise ValueError(f"threshold_m must be >= 0, got {threshold_m!r}")
+    ends = trajectories[:, :, -1]
+    rows = np.arange(n)
+    free = valid.copy()  # neither taken nor suppressed
+    taken = np.zeros((n, q), bool)
+    pick = np.zeros((n, num_modes), np.int64)
+    for k in range(num_modes):
+        s = np.where(free, scores, -np.inf)
+        fallback = np.where(valid & ~taken, scores, -np.inf)  # all suppressed: the best dropped one
+        best_dropped = fallback.argmax(1)
+        choice = np.where(np.isfinite(s.max(1)), s.argmax(1), best_dropped)
+        exhausted = ~np.isfinite(fallback.max(1)) & ~np.isfinite(s.max(1))
+        choice = np.where(exhausted, pick[:, 0], choice)  # every valid query taken: repeat the best
+        pick[:, k] = choice
+        taken[rows, choice] = True
+        near = np.linalg.norm(ends - ends[rows, choice][:, None], axis=-1) < threshold_m
+        free &= ~near & ~taken
+    return trajectories[rows[:, None], pick], scores[rows[:, None], pick]
+
+
+def valeo4cast_postprocess(trajectories: np.ndarray, scores: np.ndarray, current_xy: np.ndarray,
+                           class_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Stationary mode in place of the least probable one (score 1); always-static classes get the
+    stationary future in every mode, scored 1 for the first and 0 for the duplicates.
+
+    With K = 1 the replacement would leave no moving forecast, so only the always-static rule applies.
+
+    Args:
+        trajectories: (n, K, T, 2), modes best first; scores: (n, K); current_xy: (n, 2), the same
+            frame as the trajectories; class_id: (n,) taxonomy ids.
+
+    Returns:
+        new (n, K, T, 2) trajectories and (n, K) scores (the inputs are not modified).
+    """
+    n, k = scores.shape
+    if trajectories.shape[:2] != (n, k) or current_xy.shape != (n, 2) or np.shape(class_id) != (n,):
+        raise ValueError(f"shapes disagree: trajectories {trajectories.shape}, scores {scores.shape}, "
+                         f"current_xy {current_xy.shape}, class_id {np.shape(class_id)}")  # fmt: skip
+    trajectories, scores = trajectories.copy(), scores.copy()
+    stationary = np.broadcast_to(current_xy[:, None, :], (n, trajectories.shape[2], 2))
+    if k > 1:
+        trajectories[:, -1] = stationary
+        scores[:, -1] = 1.0
+    static = ALWAYS_STATIC_MASK[np.asarray(class_id)]
+    trajectories[static] = stationary[static][:, None]
+    scores[static] = 0.0
+    scores[static, 0] = 1.0
+    return trajectories, scores
