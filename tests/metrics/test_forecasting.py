@@ -182,6 +182,22 @@ def test_parallel_greedy_is_the_sequential_greedy(num_p, num_g, density, seed):
 
 
 
+@settings(max_examples=100, deadline=None)
+@given(num_p=st.integers(0, 60), num_g=st.integers(0, 60), spread=st.sampled_from([3.0, 10.0, 1e4]),
+       seed=st.integers(0, 2**31))  # fmt: skip
+def test_dense_and_hashed_candidate_pairs_agree(num_p, num_g, spread, seed):
+    rng = np.random.default_rng(seed)
+    p_key, g_key = rng.integers(0, 4, num_p), rng.integers(0, 4, num_g)
+    ref = np.array([2.5e3, -1.2e3])
+    p_xy = ref + rng.uniform(-spread, spread, (num_p, 2))
+    g_xy = ref + rng.uniform(-spread, spread, (num_g, 2))
+    g_xy[: min(num_p, num_g) // 2] = p_xy[: min(num_p, num_g) // 2] + rng.choice([0.0, 4.0, -4.0], 2)  # at the bound
+    refs_p, refs_g = np.tile(ref, (num_p, 1)), np.tile(ref, (num_g, 1))
+    dense = F._dense_pairs(p_key, p_xy, g_key, g_xy, 4.0)
+    hashed = F._hashed_pairs(p_key, p_xy, g_key, g_xy, refs_p, refs_g, 4.0)
+    as_set = lambda e: sorted(zip(e[0].tolist(), e[1].tolist(), e[2].tolist()))  # noqa: E731
+    assert as_set(dense) == as_set(hashed)
+
 def _looped_average_precision(matched, hit, fp_prof, cls, num_gt):
     """The official AP, one cell at a time: the oracle of F._average_precision."""
     num_t, num_s, num_p = matched.shape

@@ -456,15 +456,34 @@ def _pred_profiles(traj, xy, class_id, tol_steps) -> np.ndarray:
     return np.where(static, 0, np.where(linear, 1, 2))
 
 
+_DENSE_PAIRS = 1 << 15  # below this many (pred, gt) combinations, testing them all is cheaper than hashing
+
+
 def _candidate_pairs(p_key, p_xy, g_key, g_xy, ref_xy_p, ref_xy_g, max_dist):
-    """All (pred, gt) pairs of equal key closer than `max_dist`, via a spatial hash.
+    """All (pred, gt) pairs of equal key closer than `max_dist` (in no particular order).
+
+    Returns:
+        ep, eg: (E,) int64 indices; ed: (E,) float64 distances, as the official center_distance.
+    """
+    if len(p_key) * len(g_key) <= _DENSE_PAIRS:
+        return _dense_pairs(p_key, p_xy, g_key, g_xy, max_dist)
+    return _hashed_pairs(p_key, p_xy, g_key, g_xy, ref_xy_p, ref_xy_g, max_dist)
+
+
+def _dense_pairs(p_key, p_xy, g_key, g_xy, max_dist):
+    """`_candidate_pairs` by testing every combination (one frame of the environment)."""
+    ep, eg = np.nonzero(p_key[:, None] == g_key[None, :])
+    ed = _norm2(g_xy[eg] - p_xy[ep])
+    keep = ed < max_dist
+    return ep[keep], eg[keep], ed[keep]
+
+
+def _hashed_pairs(p_key, p_xy, g_key, g_xy, ref_xy_p, ref_xy_g, max_dist):
+    """`_candidate_pairs` via a spatial hash, for many frames at once.
 
     Coordinates are hashed relative to a per-agent reference point (the frame's ego), which keeps
     the cell indices small; a cell larger than `max_dist` and clipping (which only merges far cells)
     guarantee no pair is lost to rounding.
-
-    Returns:
-        ep, eg: (E,) int64 indices; ed: (E,) float64 distances, as the official center_distance.
     """
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
     if len(p_key) == 0 or len(g_key) == 0:
