@@ -1,0 +1,168 @@
+"""MTRPolicy: valid actions on a real env step, save/load, resume, determinism and input checks."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from conftest import TINY
+
+from agents.mtr.data import collect_frames
+from agents.mtr.policy import MTRPolicy
+from v4c_env.taxonomy import ALWAYS_STATIC_MASK
+
+
+@pytest.fixture(scope="module")
+def trained(frames):
+    policy = MTRPolicy(TINY, seed=0)
+    policy.learn(frames, epochs=1, batch_size=3, log=None)
+    return policy
+
+
+def test_predict_passes_the_env_checks_on_a_real_step(trained, env_kwargs):
+    env = gym.make("V4CForecast-v0", **env_kwargs)
+    obs, _ = env.reset(seed=0)
+    steps = 0
+    done = False
+    seen_static = False
+    while not done:
+        action = trained.predict(obs)
+        assert env.action_space.contains(action)
+        live = obs["track_valid"].astype(bool)
+        assert (action["scores"][live] > 0).any(axis=1).all()
+        assert np.all(action["trajectories"][~live] == 0)
+        static = live & ALWAYS_STATIC_MASK[obs["track_class"]]
+        seen_static |= bool(static.any())
+        if static.any():  # always-static classes stay where they are
+            now = obs["tracks"][static, -1, :2]
+            np.testing.assert_allclose(action["trajectories"][static], np.broadcast_to(now[:, None, None], (len(now), 5, 6, 2)), atol=1e-4)
+        obs, reward, done, _, info = env.step(action)  # the env's _check_action raises on a bad action
+        assert 0.0 <= reward <= 1.0
+        steps += 1
+    assert steps >= 2 and np.isfinite(info["episode_metrics"]["mAP_F"])
+    assert seen_static  # the scene has bollards, cones or signs: the static rule was checked
+
+
+def test_predict_stationary_mode_has_score_one(trained, frames, env_kwargs):
+    env = gym.make("V4CForecast-v0", **env_kwargs)
+    obs, _ = env.reset(seed=0)
+    action = trained.predict(obs)
+    moving = obs["track_valid"].astype(bool) & ~ALWAYS_STATIC_MASK[obs["track_class"]]
+    assert moving.sum() > 5
+    now = obs["tracks"][moving, -1, :2]
+    np.testing.assert_array_equal(action["scores"][moving, -1], 1.0)
+    assert (action["scores"][moving, :-1] < 1.0).all()  # the learnt modes keep their probabilities
+    np.testing.assert_allclose(action["trajectories"][moving, -1], np.broadcast_to(now[:, None], (len(now), 6, 2)), atol=1e-4)
+
+
+def test_predict_rejects_bad_observations(trained, env_kwargs):
+    env = gym.make("V4CForecast-v0", **env_kwargs)
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(ValueError, match="dict observation"):
+        trained.predict(np.zeros(3))
+    with pytest.raises(ValueError, match="missing keys"):
+        trained.predict({k: v for k, v in obs.items() if k != "tracks"})
+    bad = dict(obs, tracks=obs["tracks"].copy())
+    bad["tracks"][0, -1, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        trained.predict(bad)
+    with pytest.raises(ValueError, match="shapes disagree"):
+        trained.predict(dict(obs, tracks_mask=obs["tracks_mask"][:, :-1]))
+
+
+def test_predict_without_map_and_without_tracks(trained, tiny_scene):
+    env = gym.make("V4CForecast-v0", scenes=(tiny_scene,), include_map=False, max_tracks=32)
+    obs, _ = env.reset(seed=0)
+    env.step(trained.predict(obs))
+    empty = {k: np.zeros_like(v) for k, v in obs.items()}
+    action = trained.predict(empty)
+    assert action["trajectories"].shape == (32, 5, 6, 2) and not action["scores"].any()
+
+
+def test_save_load_round_trip(trained, tmp_path, env_kwargs):
+    path = tmp_path / "mtr.pt"
+    trained.save(path)
+    assert [p.name for p in tmp_path.iterdir()] == ["mtr.pt"]  # the temp file was renamed away
+    loaded = MTRPolicy.load(path)
+    assert loaded.config == trained.config and loaded.progress == trained.progress
+    env = gym.make("V4CForecast-v0", **env_kwargs)
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(trained.predict(obs))
+    a, b = trained.predict(obs), loaded.predict(obs)
+    np.testing.assert_array_equal(a["trajectories"], b["trajectories"])
+    np.testing.assert_array_equal(a["scores"], b["scores"])
+    trained.save(path)  # overwriting an existing checkpoint works too
+    assert MTRPolicy.load(path).progress == trained.progress
+
+
+def test_load_rejects_foreign_files(tmp_path):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not an MTRPolicy checkpoint"):
+        MTRPolicy.load(junk)
+    torch.save({"version": 99}, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="version"):
+        MTRPolicy.load(tmp_path / "old.pt")
+
+
+def test_resume_continues_training_to_the_same_weights(frames, tmp_path):
+    straight = MTRPolicy(TINY, seed=3)
+    straight.learn(frames, epochs=2, batch_size=2, log=None)
+    interrupted = MTRPolicy(TINY, seed=3)
+    interrupted.learn(frames, epochs=1, batch_size=2, log=None)
+    interrupted.save(tmp_path / "ckpt.pt")
+    resumed = MTRPolicy.load(tmp_path / "ckpt.pt")
+    history = resumed.learn(frames, epochs=2, batch_size=2, log=None)
+    assert len(history) == 1 and resumed.progress["pretrain"] == 2  # only the missing epoch ran
+    for (name, a), b in zip(straight.model.state_dict().items(), resumed.model.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+
+
+def test_finetune_phase_uses_its_own_progress(frames):
+    policy = MTRPolicy(TINY, seed=0)
+    policy.learn(frames, epochs=1, batch_size=3, log=None)
+    intentions = policy.model.intentions.clone()
+    before = [p.detach().clone() for p in policy.model.parameters()]
+    policy.learn(frames, epochs=1, phase="finetune", batch_size=3, log=None)
+    assert policy.progress == {"pretrain": 1, "finetune": 1}
+    torch.testing.assert_close(policy.model.intentions, intentions)  # fitted once, on pretraining data
+    assert any(not torch.equal(a, b) for a, b in zip(before, policy.model.parameters()))
+
+
+def test_same_seed_same_data_same_weights(env_kwargs):
+    a = collect_frames(1, "one_to_one_t0", seed=5, **env_kwargs)
+    b = collect_frames(1, "one_to_one_t0", seed=5, **env_kwargs)
+    assert len(a) == len(b)
+    for fa, fb in zip(a, b):
+        for key in fa.obs:
+            np.testing.assert_array_equal(fa.obs[key], fb.obs[key])
+        for key in fa.targets:
+            np.testing.assert_array_equal(fa.targets[key], fb.targets[key])
+    pa, pb = MTRPolicy(TINY, seed=1), MTRPolicy(TINY, seed=1)
+    pa.learn(a[:3], epochs=1, log=None)
+    pb.learn(b[:3], epochs=1, log=None)
+    for x, y in zip(pa.model.state_dict().values(), pb.model.state_dict().values()):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [({"config": {"bogus": 1}}, "unknown MTRConfig keys"), ({"seed": -1}, "seed"), ({"lr": 0.0}, "lr"),
+     ({"config": 3}, "config must be")],
+)  # fmt: skip
+def test_bad_policy_arguments(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        MTRPolicy(**kwargs)
+
+
+def test_bad_learn_arguments(frames):
+    policy = MTRPolicy(TINY)
+    with pytest.raises(ValueError, match="phase"):
+        policy.learn(frames, epochs=1, phase="warmup")
+    with pytest.raises(ValueError, match="non-empty list of Frame"):
+        policy.learn([], epochs=1)
+    with pytest.raises(ValueError, match="batch_size"):
+        policy.learn(frames, epochs=1, batch_size=0)
+    with pytest.raises(ValueError, match="unknown matching strategy"):
+        collect_frames(1, "nearest", seed=0)
