@@ -651,14 +651,18 @@ def _to_city(xy: np.ndarray, ego_xy: np.ndarray, ego_yaw: float) -> np.ndarray:
 def _features(boxes: np.ndarray, valid: np.ndarray, ego_xy: np.ndarray, ego_yaw: float) -> np.ndarray:
     """(n, h, 8) float32 FEATURES from (n, h, 7) city-frame boxes; velocity by backward differences
     at 10 Hz (0 where the previous step is missing)."""
-    xy = _to_ego(boxes[..., :2], ego_xy, ego_yaw)
-    heading = wrap_angle(boxes[..., 6] - ego_yaw)
-    velocity = np.zeros_like(xy)
-    both = valid[:, 1:] & valid[:, :-1]
-    velocity[:, 1:] = np.where(both[..., None], (xy[:, 1:] - xy[:, :-1]) * 10.0, 0.0)
-    out = np.concatenate([xy, heading[..., None], velocity, boxes[..., 3:6]], axis=-1)
-    out = np.where(valid[..., None], out, 0.0)
-    return np.clip(out, -POSITION_BOUND_M, POSITION_BOUND_M).astype(np.float32)
+    out = np.empty(boxes.shape[:2] + (len(FEATURES),))
+    xy = out[..., :2]
+    xy[...] = _to_ego(boxes[..., :2], ego_xy, ego_yaw)
+    out[..., 2] = wrap_angle(boxes[..., 6] - ego_yaw)
+    out[:, 0, 3:5] = 0.0
+    velocity = out[:, 1:, 3:5]
+    velocity[...] = (xy[:, 1:] - xy[:, :-1]) * 10.0
+    velocity[~(valid[:, 1:] & valid[:, :-1])] = 0.0
+    out[..., 5:8] = boxes[..., 3:6]
+    out[~valid] = 0.0
+    np.clip(out, -POSITION_BOUND_M, POSITION_BOUND_M, out=out)
+    return out.astype(np.float32)
 
 
 def _resample(xy: np.ndarray, count: np.ndarray, num: int) -> np.ndarray:

@@ -1097,8 +1097,10 @@ class Tracker:
             track_ids = self._last_output.track_ids  # output by the last step, hence live
         else:
             track_ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
-            live = self._impl.live_ids()
-            unknown = ~np.isin(track_ids, live)
+            live = np.sort(self._impl.live_ids())
+            # A sorted lookup: np.isin costs ~100 us here, per env step.
+            found = live[np.minimum(np.searchsorted(live, track_ids), max(len(live) - 1, 0))] if len(live) else None
+            unknown = np.ones(len(track_ids), bool) if found is None else found != track_ids
             if unknown.any():
                 raise ValueError(f"history: track_ids {track_ids[unknown][:5].tolist()} are not live tracks")
         ring = self._timestamps.shape[0]
