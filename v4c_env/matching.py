@@ -109,9 +109,11 @@ def _candidate_pairs(track_xy, track_mask, gt_xy, gt_mask, max_m) -> tuple[np.nd
 def _disc(xy: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Centre (n, 2) and radius (n,) of a disc holding each history's valid points (the disc
     around their bounding box)."""
-    w = mask[..., None]
-    lo = np.where(w, xy, np.inf).min(axis=1)
-    hi = np.where(w, xy, -np.inf).max(axis=1)
+    # Reductions over a contiguous last axis: numpy is ~5x slower over the middle axis of (n, H, 2).
+    coords = np.ascontiguousarray(xy.transpose(0, 2, 1))
+    w = mask[:, None, :]
+    lo = np.where(w, coords, np.inf).min(axis=2)
+    hi = np.where(w, coords, -np.inf).max(axis=2)
     with np.errstate(invalid="ignore"):  # inf - inf: a history with no valid point shares no step
         centre, half = (lo + hi) / 2, (hi - lo) / 2
     return centre, np.sqrt(np.einsum("nc,nc->n", half, half))
