@@ -7,7 +7,7 @@
     action = policy.predict(obs)                               # valid for env.action_space
     policy.save("mtr.pt"); policy = MTRPolicy.load("mtr.pt")
 
-Training is deterministic for a seed (weights from torch.manual_seed(seed), batches shuffled by a
+Training is deterministic for a seed (weights drawn from a generator seeded with it, batches shuffled by a
 generator keyed on (seed, phase, epoch), no dropout), so an interrupted run that resumes from a
 checkpoint reaches the same weights as one that did not stop (on one thread).
 """
@@ -62,8 +62,9 @@ class MTRPolicy:
         self.seed = int(seed)
         self.lr, self.weight_decay, self.grad_clip = float(lr), float(weight_decay), float(grad_clip)
         self.trajectory_bound_m = float(trajectory_bound_m)
-        torch.manual_seed(self.seed)
-        self.model = MTRModel(config)
+        with torch.random.fork_rng():  # seeded weights without resetting the caller's global generator
+            torch.manual_seed(self.seed)
+            self.model = MTRModel(config)
         self.intentions_fitted = False
         self.progress = {phase: 0 for phase in PHASES}  # epochs done per phase
         self._phase: str | None = None
@@ -112,7 +113,8 @@ class MTRPolicy:
                                                            frame.obs["track_class"])  # fmt: skip
         b = self.trajectory_bound_m
         trajectories[:n] = np.clip(ego_traj, -b, b)
-        # The top mode of a row has probability >= 1/Q > 0; the clip keeps float rounding in [0, 1].
+        # Scores stay in [0, 1]; the 0-scored duplicates of an always-static row become tiny positives
+        # (harmless: identical trajectories, and the static mode keeps the top score).
         scores[:n] = np.clip(mode_scores, np.finfo(np.float32).tiny, 1.0)
         return {"trajectories": trajectories, "scores": scores}
 

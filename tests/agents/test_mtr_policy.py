@@ -166,3 +166,25 @@ def test_bad_learn_arguments(frames):
         policy.learn(frames, epochs=1, batch_size=0)
     with pytest.raises(ValueError, match="unknown matching strategy"):
         collect_frames(1, "nearest", seed=0)
+
+
+def test_dense_10hz_policy_trains_and_acts(frames, env_kwargs):
+    policy = MTRPolicy({**TINY, "dense_10hz": True}, seed=0)
+    history = policy.learn(frames[:3], epochs=1, batch_size=3, log=None)
+    assert np.isfinite(history[0]["total"])
+    env = gym.make("V4CForecast-v0", **env_kwargs)
+    obs, _ = env.reset(seed=0)
+    action = policy.predict(obs)
+    assert env.action_space.contains(action)
+    env.step(action)
+
+
+def test_seeded_weights_leave_the_global_generator_alone():
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    a = MTRPolicy(TINY, seed=7)
+    torch.testing.assert_close(torch.rand(3), expected)  # the caller's stream is untouched
+    b = MTRPolicy(TINY, seed=7)
+    for x, y in zip(a.model.state_dict().values(), b.model.state_dict().values()):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
