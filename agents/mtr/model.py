@@ -314,7 +314,8 @@ class MTRModel(nn.Module):
 
         # Exact distances (not the matmul form, whose rounding depends on N): the neighbours of a token
         # must not change when padding is appended.
-        dist = torch.cdist(centres, centres, compute_mode="donot_use_mm_for_euclid_dist").masked_fill(~valid[:, None, :], float("inf"))
+        dist = torch.cdist(centres, centres, compute_mode="donot_use_mm_for_euclid_dist")
+        dist = dist.masked_fill(~valid[:, None, :], float("inf"))  # (B, N, N), padded keys unreachable
         n = x.shape[1]
         k = min(cfg.encoder_neighbors, n)
         near = nearest(dist, k)
@@ -354,6 +355,8 @@ class MTRModel(nn.Module):
             raise ValueError(f"decode must be a bool tensor of shape {tuple(batch['track_valid'].shape)}")
         if (decode & ~batch["track_valid"]).any():
             raise ValueError("decode selects padded track slots (track_valid is 0 there)")
+        if not decode.any():
+            raise ValueError("decode selects no agent")
         cfg = self.config
         enc = self.encode(batch)
         fb, fa = torch.nonzero(decode, as_tuple=True)
@@ -390,6 +393,7 @@ class MTRModel(nn.Module):
         nq = intentions.shape[1]
         content = self.query_agent(agent_token)[:, None, :].expand(-1, intentions.shape[1], -1)
         anchor = intentions[:, :, None, :] * self.horizon[:, None]  # (n, Q, T, 2) straight lines
+        mean_speed = intentions[:, :, None, :] / (cfg.future_steps * cfg.future_dt_s)  # their velocity
         endpoint, trajectory = intentions, anchor
         lm = min(cfg.map_per_query, km)
         steps = torch.tensor([cfg.future_steps // 2 - 1, cfg.future_steps - 1])  # half-way and the end
@@ -420,7 +424,7 @@ class MTRModel(nn.Module):
                 "mean": mean,
                 "log_std": out[..., 2:4].clamp(-1.609, 5.0),  # std of at least 0.2 m, as MTR
                 "rho": 0.5 * torch.tanh(out[..., 4]),
-                "vel": intentions[:, :, None, :] / (cfg.future_steps * cfg.future_dt_s) + out[..., 5:7] * _METRES_PER_UNIT,
+                "vel": mean_speed + out[..., 5:7] * _METRES_PER_UNIT,
                 "logits": logit_head(content)[..., 0].masked_fill(~qmask, _NEG),
             }
             layers.append(layer)

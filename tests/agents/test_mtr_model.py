@@ -143,5 +143,11 @@ def test_bad_inputs_give_value_errors(frames):
         model(dict(batch, track_class=batch["track_class"] + 26), decode)
     with pytest.raises(ValueError, match="decode must be a bool"):
         model(batch, decode.long())
+    with pytest.raises(ValueError, match="selects no agent"):
+        model(batch, torch.zeros_like(decode))
+    shorter = dict(batch, track_valid=batch["track_valid"].clone())
+    shorter["track_valid"][0, -1] = False  # the last slot becomes padding
+    with pytest.raises(ValueError, match="padded track slots"):
+        model(shorter, decode)
     with pytest.raises(ValueError, match="intention points must have shape"):
         model.set_intentions(np.zeros((4, 99, 2)), np.ones((4, 99), bool))
