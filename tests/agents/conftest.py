@@ -1,4 +1,4 @@
-"""Fixtures of the MTR tests: one tiny synthetic scene (31 sweeps, 7 frames) and a tiny model size."""
+"""Fixtures of the MTR tests: one tiny synthetic scene (31 sweeps) and its rollout frames."""
 
 from __future__ import annotations
 
@@ -7,10 +7,6 @@ import torch
 
 from agents.mtr.data import collect_frames
 from v4c_env.worlds import synthetic
-
-TINY = dict(d_model=16, num_heads=2, ffn_dim=32, encoder_layers=1, decoder_layers=2, encoder_neighbors=8,
-            decoder_agents=6, map_pool=8, map_per_query=4, num_intentions=8)  # fmt: skip
-
 
 @pytest.fixture(autouse=True)
 def _one_thread():

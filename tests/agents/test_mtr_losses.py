@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from conftest import TINY
+from mtr_tiny import TINY
 
 from agents.mtr.losses import LossWeights, gmm_nll, mtr_loss, positive_mode, target_velocity
 from agents.mtr.policy import MTRPolicy

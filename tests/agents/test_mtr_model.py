@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from conftest import TINY
+from mtr_tiny import TINY
 
 from agents.mtr.data import Frame, collate
 from agents.mtr.intention import fit_intentions

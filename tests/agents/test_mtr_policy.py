@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import TINY
+from mtr_tiny import TINY
 
 from agents.mtr.data import collect_frames
 from agents.mtr.policy import MTRPolicy

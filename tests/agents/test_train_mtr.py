@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import TINY
+from mtr_tiny import TINY
 
 from agents import train_mtr
 from agents.mtr.policy import MTRPolicy
