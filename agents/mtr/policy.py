@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -156,6 +157,7 @@ class MTRPolicy:
             order = np.random.default_rng([self.seed, PHASES.index(phase), epoch]).permutation(len(frames))
             sums: dict = {}
             count = 0
+            started = time.perf_counter()
             self.model.train()
             for start in range(0, len(frames), batch_size):
                 parts = self._train_step([frames[i] for i in order[start : start + batch_size]])
@@ -168,7 +170,9 @@ class MTRPolicy:
             self.progress[phase] = epoch + 1
             history.append(metrics)
             if log is not None:
-                log(f"[{phase}] epoch {epoch + 1}/{epochs}  " + "  ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
+                parts = "  ".join(f"{k} {v:.3f}" for k, v in metrics.items())
+                took = time.perf_counter() - started
+                log(f"[{phase}] epoch {epoch + 1}/{epochs}  {parts}  ({count} batches, {took:.0f} s)")
             if callback is not None:
                 callback(self, phase, epoch + 1, metrics)
         return history
