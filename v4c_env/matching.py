@@ -167,7 +167,7 @@ def assign(d: np.ndarray, cardinality: str, threshold_m: float = DEFAULT_THRESHO
     cols_in = np.flatnonzero(allowed.any(axis=0))
     if rows_in.size == 0:
         return Match(gt_index, distance)
-    sub = d[np.ix_(rows_in, cols_in)]
+    sub = d[rows_in][:, cols_in]
     sub_allowed = sub < threshold_m
     cost = np.where(sub_allowed, sub, threshold_m * (sub.shape[0] + sub.shape[1] + 1))
     rows, cols = linear_sum_assignment(cost)
