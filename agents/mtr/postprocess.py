@@ -18,6 +18,8 @@ def endpoint_nms(trajectories: np.ndarray, scores: np.ndarray, valid: np.ndarray
     """Greedy NMS on endpoints: take the best-scored query, drop those whose endpoint is within
     threshold_m of it, repeat until num_modes are taken. When fewer survive, the best of the dropped
     queries fill the rest; an agent with fewer valid queries than num_modes repeats its best one.
+    The taken modes are then sorted by score, best first (a dropped query that fills a slot may
+    outscore a later survivor).
 
     Args:
         trajectories: (n, Q, T, 2); scores: (n, Q) probabilities; valid: (n, Q) bool, one valid per row.
@@ -50,18 +52,21 @@ def endpoint_nms(trajectories: np.ndarray, scores: np.ndarray, valid: np.ndarray
         taken[rows, choice] = True
         near = np.linalg.norm(ends - ends[rows, choice][:, None], axis=-1) < threshold_m
         free &= ~near & ~taken
+    order = np.argsort(-scores[rows[:, None], pick], axis=1, kind="stable")  # best first
+    pick = np.take_along_axis(pick, order, axis=1)
     return trajectories[rows[:, None], pick], scores[rows[:, None], pick]
 
 
 def valeo4cast_postprocess(trajectories: np.ndarray, scores: np.ndarray, current_xy: np.ndarray,
                            class_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Stationary mode in place of the least probable one (score 1); always-static classes get the
-    stationary future in every mode, scored 1 for the first and 0 for the duplicates.
+    """Stationary mode in place of the least probable one of each row (its argmin score; the first on
+    a tie), scored 1; always-static classes get the stationary future in every mode, scored 1 for the
+    first and 0 for the duplicates.
 
     With K = 1 the replacement would leave no moving forecast, so only the always-static rule applies.
 
     Args:
-        trajectories: (n, K, T, 2), modes best first; scores: (n, K); current_xy: (n, 2), the same
+        trajectories: (n, K, T, 2), modes in any order; scores: (n, K) finite; current_xy: (n, 2), the same
             frame as the trajectories; class_id: (n,) taxonomy ids.
 
     Returns:
@@ -73,9 +78,13 @@ def valeo4cast_postprocess(trajectories: np.ndarray, scores: np.ndarray, current
                          f"current_xy {current_xy.shape}, class_id {np.shape(class_id)}")  # fmt: skip
     trajectories, scores = trajectories.copy(), scores.copy()
     stationary = np.broadcast_to(current_xy[:, None, :], (n, trajectories.shape[2], 2))
-    if k > 1:
-        trajectories[:, -1] = stationary
-        scores[:, -1] = 1.0
+    if not np.isfinite(scores).all():
+        raise ValueError("scores must be finite")
+    if k > 1 and n:
+        rows = np.arange(n)
+        worst = scores.argmin(1)
+        trajectories[rows, worst] = stationary
+        scores[rows, worst] = 1.0
     static = ALWAYS_STATIC_MASK[np.asarray(class_id)]
     trajectories[static] = stationary[static][:, None]
     scores[static] = 0.0

@@ -51,9 +51,10 @@ def test_predict_stationary_mode_has_score_one(trained, frames, env_kwargs):
     moving = obs["track_valid"].astype(bool) & ~ALWAYS_STATIC_MASK[obs["track_class"]]
     assert moving.sum() > 5
     now = obs["tracks"][moving, -1, :2]
-    np.testing.assert_array_equal(action["scores"][moving, -1], 1.0)
-    assert (action["scores"][moving, :-1] < 1.0).all()  # the learnt modes keep their probabilities
-    np.testing.assert_allclose(action["trajectories"][moving, -1], np.broadcast_to(now[:, None], (len(now), 6, 2)), atol=1e-4)
+    s = action["scores"][moving]
+    assert ((s == 1.0).sum(1) == 1).all()  # one stationary mode per row; the learnt ones keep their probabilities
+    static = action["trajectories"][moving][np.arange(len(s)), s.argmax(1)]
+    np.testing.assert_allclose(static, np.broadcast_to(now[:, None], (len(now), 6, 2)), atol=1e-4)
 
 
 def test_predict_rejects_bad_observations(trained, env_kwargs):
@@ -188,3 +189,46 @@ def test_seeded_weights_leave_the_global_generator_alone():
     b = MTRPolicy(TINY, seed=7)
     for x, y in zip(a.model.state_dict().values(), b.model.state_dict().values()):
         torch.testing.assert_close(x, y, rtol=0, atol=0)
+
+
+def _patch_last_layer(monkeypatch, policy, edit):
+    """Make policy.model's forward pass call edit(out) on its output (for crafted decoder outputs)."""
+    forward = policy.model.forward
+
+    def patched(*args, **kwargs):
+        out = forward(*args, **kwargs)
+        edit(out)
+        return out
+
+    monkeypatch.setattr(policy.model, "forward", patched)
+
+
+def test_predict_applies_endpoint_nms(trained, env_kwargs, monkeypatch):
+    q = trained.config.num_intentions
+    assert q == 8
+    # Best first: a cluster of three endpoints, one of two, then three lone ones; without NMS the top 5
+    # would hold near-duplicates.
+    ends_x = torch.tensor([0.0, 0.5, 0.8, 5.0, 5.3, 10.0, 15.0, 20.0], dtype=torch.float64)
+
+    def edit(out):
+        last = out["layers"][-1]
+        n, _, t, _ = last["mean"].shape
+        line = torch.linspace(1 / t, 1, t, dtype=last["mean"].dtype)
+        mean = torch.zeros_like(last["mean"])
+        mean[..., 0] = ends_x.to(mean.dtype)[None, :, None] * line
+        last["mean"] = mean
+        last["logits"] = -torch.arange(q, dtype=last["logits"].dtype).expand(n, q).clone()
+        out["query_mask"] = torch.ones(n, q, dtype=torch.bool)
+
+    _patch_last_layer(monkeypatch, trained, edit)
+    env = gym.make("V4CForecast-v0", **env_kwargs)
+    obs, _ = env.reset(seed=0)
+    action = trained.predict(obs)
+    moving = np.flatnonzero(obs["track_valid"].astype(bool) & ~ALWAYS_STATIC_MASK[obs["track_class"]])
+    assert len(moving) > 5
+    for row in moving:
+        learnt = action["scores"][row] < 1.0  # all but the stationary mode
+        assert learnt.sum() == trained.config.num_modes - 1
+        ends = action["trajectories"][row, learnt, -1].astype(np.float64)
+        gaps = np.linalg.norm(ends[:, None] - ends[None], axis=-1)[np.triu_indices(len(ends), 1)]
+        assert gaps.min() >= trained.config.nms_threshold_m - 1e-4, (row, ends)

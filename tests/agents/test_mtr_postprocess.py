@@ -28,9 +28,41 @@ def test_nms_fills_with_best_suppressed_then_repeats():
     scores = np.array([[0.5, 0.3, 0.2]])
     valid = np.array([[True, True, False]])
     out, s = endpoint_nms(traj, scores, valid, num_modes=4)
-    # One survivor; the suppressed valid query fills mode 2; then the best repeats; the invalid never appears.
-    np.testing.assert_allclose(out[0, :, -1, 0], [10, 10.5, 10, 10])
-    np.testing.assert_allclose(s[0], [0.5, 0.3, 0.5, 0.5])
+    # One survivor; the suppressed valid query fills a slot; then the best repeats; the invalid never
+    # appears; the output is sorted by score, best first.
+    np.testing.assert_allclose(out[0, :, -1, 0], [10, 10, 10, 10.5])
+    np.testing.assert_allclose(s[0], [0.5, 0.5, 0.5, 0.3])
+
+
+def test_nms_output_is_sorted_when_a_suppressed_query_fills_a_slot():
+    # [10.5, 0] (0.4) is suppressed by [10, 0] (0.5); [30, 0] (0.1) survives; the 0.4 one fills slot 3.
+    traj = _lines([[10, 0], [10.5, 0], [30, 0]])
+    scores = np.array([[0.5, 0.4, 0.1]])
+    out, s = endpoint_nms(traj, scores, np.ones((1, 3), bool), num_modes=3)
+    np.testing.assert_allclose(s[0], [0.5, 0.4, 0.1])
+    np.testing.assert_allclose(out[0, :, -1, 0], [10, 10.5, 30])
+    # ... and the post-processing then replaces the 0.1 mode, not the 0.4 one
+    post, ps = valeo4cast_postprocess(out, s, np.zeros((1, 2)), np.array([class_id("REGULAR_VEHICLE")]))
+    np.testing.assert_allclose(ps[0], [0.5, 0.4, 1.0])
+    np.testing.assert_array_equal(post[0, :2], out[0, :2])
+    np.testing.assert_array_equal(post[0, 2], 0.0)
+
+
+def test_postprocess_replaces_the_lowest_scored_mode_in_any_order():
+    traj = np.random.default_rng(1).normal(0, 5, (2, 4, 6, 2))
+    scores = np.array([[0.1, 0.5, 0.3, 0.1000001], [0.3, 0.2, 0.05, 0.45]])
+    current = np.array([[1.0, 2.0], [3.0, 4.0]])
+    classes = np.array([class_id("REGULAR_VEHICLE")] * 2)
+    out, s = valeo4cast_postprocess(traj, scores, current, classes)
+    for row, worst in ((0, 0), (1, 2)):
+        np.testing.assert_array_equal(out[row, worst], np.broadcast_to(current[row], (6, 2)))
+        expected = scores[row].copy()
+        expected[worst] = 1.0
+        np.testing.assert_array_equal(s[row], expected)
+        keep = np.arange(4) != worst
+        np.testing.assert_array_equal(out[row, keep], traj[row, keep])
+    with pytest.raises(ValueError, match="finite"):
+        valeo4cast_postprocess(traj, np.full((2, 4), np.nan), current, classes)
 
 
 def test_nms_bad_inputs():
