@@ -303,11 +303,9 @@ class V4CForecastEnv(gym.Env):
         if self._frame > self._last_frame:
             raise ValueError("step() called after the episode ended; call reset()")
         trajectories, scores = self._check_action(action)
-        predictions = self._predictions(trajectories, scores)
-        self._episode_predictions.append(predictions)
-        frame_gt = self._frame_gt[self._frame]
-        frame_pred = dataclasses.replace(predictions, frame=np.zeros(len(predictions), dtype=np.int64))
-        frame_metrics = _headline(self._evaluate(frame_pred, frame_gt))
+        frame_pred = self._predictions(trajectories, scores)  # frame 0 of this frame's ground truth
+        self._episode_predictions.append(frame_pred)  # the list index is the episode frame
+        frame_metrics = _headline(self._evaluate(frame_pred, self._frame_gt[self._frame]))
         reward = 0.0 if not np.isfinite(frame_metrics["mAP_F"]) else frame_metrics["mAP_F"]
 
         self._frame += 1
@@ -332,7 +330,7 @@ class V4CForecastEnv(gym.Env):
             return PredictionArrays(np.zeros(0, np.int64), np.zeros((0, k, 6, 2)), np.zeros((0, k)),
                                     np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 2)))  # fmt: skip
         return PredictionArrays(
-            frame=np.concatenate([p.frame for p in parts]),
+            frame=np.concatenate([np.full(len(p), f, dtype=np.int64) for f, p in enumerate(parts)]),
             trajectories=np.concatenate([p.trajectories for p in parts]),
             mode_scores=np.concatenate([p.mode_scores for p in parts]),
             detection_scores=np.concatenate([p.detection_scores for p in parts]),
@@ -580,7 +578,7 @@ class V4CForecastEnv(gym.Env):
         ego_xy, ego_yaw = self._ego_pose(self._sweep)
         tracks = self._tracks
         return PredictionArrays(
-            frame=np.full(n, self._frame, dtype=np.int64),
+            frame=np.zeros(n, dtype=np.int64),
             trajectories=_to_city(trajectories[:n], ego_xy, ego_yaw),
             mode_scores=scores[:n],
             detection_scores=tracks.scores[rows].astype(np.float64),
