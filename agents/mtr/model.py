@@ -104,6 +104,9 @@ class MTRConfig:
             raise ValueError(f"MTRConfig.d_model={self.d_model} must be divisible by num_heads={self.num_heads}")
         if self.num_modes > 6:
             raise ValueError(f"MTRConfig.num_modes must be 1..6 (the env's limit), got {self.num_modes}")
+        if self.map_per_query > self.map_pool:
+            raise ValueError(f"MTRConfig.map_per_query={self.map_per_query} must be <= map_pool={self.map_pool} "
+                             "(each query picks its polylines from the pool)")  # fmt: skip
 
     @classmethod
     def from_dict(cls, values: dict) -> "MTRConfig":

@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from agents.mtr import fileio
 from agents.mtr.data import Frame, collate, to_agent, to_ego, trim
 from agents.mtr.intention import fit_intentions
 from agents.mtr.losses import LossWeights, mtr_loss
@@ -210,9 +209,8 @@ class MTRPolicy:
     # ------------------------------------------------------------------ persistence
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write a checkpoint atomically (a temp file in the same folder, then os.replace)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        """Write a checkpoint atomically (`fileio.atomic_write`: a temp file in the same folder, fsynced,
+        mode 0644 under umask 022, then os.replace)."""
         state = {
             "version": CHECKPOINT_VERSION,
             "config": dataclasses.asdict(self.config),
@@ -224,17 +222,7 @@ class MTRPolicy:
             "phase": self._phase,
             "optimizer": self._optimizer.state_dict() if self._optimizer is not None else None,
         }
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(state, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        fileio.atomic_write(path, lambda f: torch.save(state, f))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "MTRPolicy":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -33,12 +34,56 @@ def test_pretrain_finetune_evaluate_then_resume(tmp_path, capsys):
     assert log.count("[finetune] epoch") == 1 and "[finetune] epoch 2/2" in log
     assert second["progress"] == {"pretrain": 1, "finetune": 2}
     assert MTRPolicy.load(out / "last.pt").progress == {"pretrain": 1, "finetune": 2}
+    assert json.loads((out / "args.json").read_text())["finetune_epochs"] == 2
+
+    # The data would be rebuilt from changed arguments: refused, naming every field that differs.
+    changed = TINY_RUN + ["--finetune-epochs", "3", "--out-dir", str(out), "--resume", "--seed", "1",
+                          "--strategy", "one_to_one_t0", "--lr", "0.01"]  # fmt: skip
+    with pytest.raises(ValueError, match="differ") as error:
+        train_mtr.main(changed)
+    message = str(error.value)
+    for name in ("seed", "strategy", "lr"):
+        assert f"{name}:" in message
+    assert "finetune_epochs:" not in message and "[finetune]" not in capsys.readouterr().out
+    assert MTRPolicy.load(out / "last.pt").progress == {"pretrain": 1, "finetune": 2}  # nothing ran
+    (out / "args.json").unlink()
+    with pytest.raises(ValueError, match="args.json"):
+        train_mtr.main(TINY_RUN + ["--out-dir", str(out), "--resume"])
 
 
 def test_bad_arguments_exit_with_a_message(capsys, tmp_path):
     with pytest.raises(SystemExit):
         train_mtr.parse_args(["--strategy", "nearest"])
-    assert "--strategy must be one of" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="unknown MTRConfig keys"):
+    assert "strategy must be one of" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
         train_mtr.main(["--model", '{"width": 3}', "--out-dir", str(tmp_path / "run")])
+    assert "unknown MTRConfig keys" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [({"perception": "lidar9000"}, "unknown perception preset"), ({"strategy": "nearest"}, "strategy"),
+     ({"scenes": 0}, "scenes"), ({"batch_size": 0}, "batch_size"), ({"eval_episodes": 0}, "eval_episodes"),
+     ({"pretrain_epochs": -1}, "pretrain_epochs"), ({"threads": 0}, "threads"), ({"seed": -1}, "seed"),
+     ({"scenes": True}, "scenes"), ({"lr": 0.0}, "lr"), ({"lr": float("nan")}, "lr"), ({"num_sweeps": 3}, "num_sweeps"),
+     ({"model": "{bad json"}, "JSON"), ({"model": "[1]"}, "JSON object"), ({"model": '{"width": 3}'}, "unknown MTRConfig"),
+     ({"model": '{"map_per_query": 9, "map_pool": 4}'}, "map_per_query")],
+)  # fmt: skip
+def test_args_are_checked_on_creation(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        train_mtr.Args(**kwargs)
+
+
+def test_args_defaults_are_valid_and_zero_epochs_allowed():
+    train_mtr.Args()
+    train_mtr.Args(pretrain_epochs=0, num_sweeps=train_mtr.MIN_SWEEPS)
+
+
+def test_help_describes_every_flag(capsys):
+    with pytest.raises(SystemExit):
+        train_mtr.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for f in dataclasses.fields(train_mtr.Args):
+        assert " ".join(f.metadata["help"].split()) in text, f.name
+    assert "(default: many_to_one_past)" in text and "(default: 156)" in text
