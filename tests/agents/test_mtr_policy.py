@@ -232,3 +232,61 @@ def test_predict_applies_endpoint_nms(trained, env_kwargs, monkeypatch):
         ends = action["trajectories"][row, learnt, -1].astype(np.float64)
         gaps = np.linalg.norm(ends[:, None] - ends[None], axis=-1)[np.triu_indices(len(ends), 1)]
         assert gaps.min() >= trained.config.nms_threshold_m - 1e-4, (row, ends)
+
+
+def _agent_frame(xy, origin, heading):
+    """Hand-written (no agents.mtr.data): R(-heading) (xy - origin), xy (n, T, 2)."""
+    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    d = xy - origin[:, None, :]
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+@pytest.mark.parametrize("dense", [False, True])
+def test_action_is_the_true_future_in_the_ego_frame(frames, env_kwargs, monkeypatch, dense):
+    """A decoder that outputs the true future (agent frame) must give back the ego-frame target."""
+    policy = MTRPolicy({**TINY, "dense_10hz": dense}, seed=0)
+    env = gym.make("V4CForecast-v0", **env_kwargs)
+    obs, info = env.reset(seed=0)  # the one step whose full 3 s future lies in the 31-sweep scene
+    targets = info["targets"]["many_to_one_past"]
+    key = "future_10hz" if dense else "future"
+    truth = targets[key].astype(np.float64)
+
+    def edit(out):
+        slots = out["index"][:, 1].numpy()
+        origin, heading = out["origin"].double().numpy(), out["heading"].double().numpy()
+        assert np.abs(heading).max() > 0.5  # rotated agents: a wrong rotation cannot pass unseen
+        agent = _agent_frame(truth[slots], origin, heading)  # (n, T, 2)
+        last = out["layers"][-1]
+        n, q = last["logits"].shape
+        last["mean"] = torch.from_numpy(agent)[:, None].expand(n, q, *agent.shape[1:]).clone()
+        last["logits"] = -torch.arange(q, dtype=torch.float32).expand(n, q).clone()
+        out["query_mask"] = torch.ones(n, q, dtype=torch.bool)
+
+    _patch_last_layer(monkeypatch, policy, edit)
+    action = policy.predict(obs)
+    rows = np.flatnonzero(targets["matched"] & targets["future_mask"].all(1) & obs["track_valid"].astype(bool)
+                          & ~ALWAYS_STATIC_MASK[obs["track_class"]])  # fmt: skip
+    assert len(rows) > 3
+    expected = targets["future"][rows].astype(np.float64)  # 2 Hz, ego frame
+    for row, want in zip(rows, expected):
+        learnt = action["scores"][row] < 1.0  # the stationary mode aside
+        assert learnt.sum() == policy.config.num_modes - 1
+        np.testing.assert_allclose(action["trajectories"][row, learnt], np.broadcast_to(want, (learnt.sum(), 6, 2)),
+                                   atol=1e-5, rtol=0)  # fmt: skip
+
+
+def test_training_targets_are_in_the_agent_frame():
+    """`_targets` turns ego-frame futures into the decoded agent's frame (origin at it, x along its heading)."""
+    for dense, key, steps in ((False, "future", 6), (True, "future_10hz", 30)):
+        policy = MTRPolicy({**TINY, "dense_10hz": dense})
+        k = torch.arange(1, steps + 1, dtype=torch.float32)
+        # Slot 1 of frame 0: at (10, 5), heading +y (pi/2), moving 1 m per step along its heading, i.e. +y.
+        future = torch.zeros(1, 2, steps, 2)
+        future[0, 1, :, 0] = 10.0
+        future[0, 1, :, 1] = 5.0 + k
+        batch = {key: future, key + "_mask": torch.ones(1, 2, steps, dtype=torch.bool)}
+        out = {"index": torch.tensor([[0, 1]]), "origin": torch.tensor([[10.0, 5.0]]), "heading": torch.tensor([np.pi / 2])}
+        target, mask = policy._targets(batch, out)
+        assert target.shape == (1, steps, 2) and mask.all()
+        torch.testing.assert_close(target[0, :, 0], k, atol=1e-5, rtol=0)  # straight ahead
+        torch.testing.assert_close(target[0, :, 1], torch.zeros(steps), atol=1e-5, rtol=0)
