@@ -123,7 +123,9 @@ class MTRPolicy:
     def learn(self, frames: list[Frame], epochs: int, phase: str = "pretrain", batch_size: int = 8,
               callback=None, log=print) -> list[dict]:  # fmt: skip
         """Train on `frames` until `epochs` epochs of `phase` are done (a resumed policy continues
-        from `progress[phase]`). The intention points are fitted on the first call's frames.
+        from `progress[phase]`; with nothing left to run, nothing changes, the optimizer included).
+        The intention points are fitted on the first call's frames (even with no epoch to run). Pretraining
+        once finetuning has begun is a ValueError (it would undo the finetuning).
 
         Args:
             frames: from `collect_frames` (targets of one strategy).
@@ -148,7 +150,12 @@ class MTRPolicy:
             points, mask = fit_intentions(frames, self.config.num_intentions, seed=self.seed)
             self.model.set_intentions(points, mask)
             self.intentions_fitted = True
-        if self._phase != phase or self._optimizer is None:
+        if self.progress[phase] >= epochs:
+            return []  # nothing to run: the optimizer (and its phase) stay as they are
+        if phase == "pretrain" and self.progress["finetune"] > 0:
+            raise ValueError(f"cannot pretrain after finetuning (finetune epochs done: {self.progress['finetune']}); "
+                             "pretraining now would undo the finetuning and reset its optimizer")  # fmt: skip
+        if self._phase != phase or self._optimizer is None:  # built only when an epoch will run
             self._phase = phase
             self._optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay)
         history = []

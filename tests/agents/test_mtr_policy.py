@@ -290,3 +290,26 @@ def test_training_targets_are_in_the_agent_frame():
         assert target.shape == (1, steps, 2) and mask.all()
         torch.testing.assert_close(target[0, :, 0], k, atol=1e-5, rtol=0)  # straight ahead
         torch.testing.assert_close(target[0, :, 1], torch.zeros(steps), atol=1e-5, rtol=0)
+
+
+def test_phase_switches_keep_progress_and_optimizer(frames, tmp_path):
+    policy = MTRPolicy(TINY, seed=0)
+    policy.learn(frames[:3], epochs=1, batch_size=3, log=None)
+    policy.learn(frames[:3], epochs=1, phase="finetune", batch_size=3, log=None)
+    optimizer = policy._optimizer
+    weights = [p.detach().clone() for p in policy.model.parameters()]
+    # Pretraining that has nothing left to run: no new optimizer, no phase change, no weight change.
+    assert policy.learn(frames[:3], epochs=1, phase="pretrain", log=None) == []
+    assert policy._optimizer is optimizer and policy._phase == "finetune"
+    assert all(torch.equal(a, b) for a, b in zip(weights, policy.model.parameters()))
+    # More pretraining after finetuning would undo it: refused, nothing touched.
+    with pytest.raises(ValueError, match="cannot pretrain after finetuning"):
+        policy.learn(frames[:3], epochs=2, phase="pretrain", log=None)
+    assert policy.progress == {"pretrain": 1, "finetune": 1} and policy._optimizer is optimizer
+    assert all(torch.equal(a, b) for a, b in zip(weights, policy.model.parameters()))
+    # The same after a save/load: the finetuning optimizer state survives a no-op pretraining call.
+    policy.save(tmp_path / "c.pt")
+    loaded = MTRPolicy.load(tmp_path / "c.pt")
+    state = loaded._optimizer.state_dict()["state"]
+    assert loaded.learn(frames[:3], epochs=1, phase="pretrain", log=None) == []
+    assert loaded._optimizer.state_dict()["state"].keys() == state.keys() and loaded._phase == "finetune"
