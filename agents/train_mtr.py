@@ -3,7 +3,8 @@
 1. Pretrain on oracle perception (the ground-truth tracks, curated): targets of the oracle tracks.
 2. Finetune on imperfect perception (detector + AB3DMOT) with the targets of a matching strategy
    (default many_to_one_past, the paper's best).
-3. Evaluate on synthetic:val against ConstantVelocityForecaster, in the same run, on the same episodes.
+3. Evaluate on synthetic:val against ConstantVelocityForecaster, in the same run, on the same episodes
+   (their forecasts pooled into one mAP_f, as the protocol scores a split).
 
     python agents/train_mtr.py --scenes 64 --pretrain-episodes 8 --finetune-episodes 8 --out-dir runs/mtr
     python agents/train_mtr.py --out-dir runs/mtr --resume     # continues from runs/mtr/last.pt
@@ -33,7 +34,9 @@ from agents.mtr.data import collect_frames
 from agents.mtr.model import MTRConfig
 from agents.mtr.policy import MTRPolicy
 from baselines.forecasters import ConstantVelocityForecaster
+from v4c_env.env import _headline  # mAP_F, non-linear mAP_F, ADE, FDE of a ForecastingResult
 from v4c_env.matching import STRATEGIES
+from v4c_env.metrics.forecasting import GroundTruthAgents, PredictionArrays, evaluate_arrays
 from v4c_env.perception.config import PerceptionConfig
 from v4c_env.worlds import synthetic
 
@@ -160,22 +163,51 @@ def scene_source(split: str, args: Args):
     return {"scenes": tuple(synthetic.generate_scene(split, i, config) for i in range(args.scenes))}
 
 
+def pool_episodes(episodes: list) -> tuple[PredictionArrays, GroundTruthAgents]:
+    """One protocol-style evaluation set of several episodes: the frames of episode e follow those of
+    the episodes before it (frame indices offset), so evaluate_arrays scores them together.
+
+    Args:
+        episodes: (PredictionArrays, GroundTruthAgents) of each episode, as the env keeps them.
+    """
+    pred_keys = ("frame", "trajectories", "mode_scores", "detection_scores", "class_id", "xy")
+    gt_keys = ("frame", "class_id", "xy", "ego_xy", "future_xy", "num_future", "frame_ego_xy", "frame_evaluated")
+    preds = {k: [] for k in pred_keys}
+    gts = {k: [] for k in gt_keys}
+    offset = 0
+    for p, g in episodes:
+        for k in pred_keys:
+            preds[k].append(getattr(p, k) + offset if k == "frame" else getattr(p, k))
+        for k in gt_keys:
+            gts[k].append(getattr(g, k) + offset if k == "frame" else getattr(g, k))
+        offset += g.num_frames
+    pred = PredictionArrays(**{k: np.concatenate(v) for k, v in preds.items()})
+    gt = GroundTruthAgents(**{k: np.concatenate(v) for k, v in gts.items()})
+    return pred, gt
+
+
 def evaluate(forecaster, episodes: int, seed: int, env_kwargs: dict) -> dict:
-    """Mean over episodes of the episode metrics (mAP_f, non-linear mAP_f, ADE, FDE) and the mean reward."""
+    """mAP_f, non-linear mAP_f, ADE, FDE of all the episodes' forecasts pooled into one evaluation (as
+    the protocol scores a split), the mean reward, and `mean_episode_mAP_F`, the mean of the episodes'
+    own mAP_f (what `info["episode_metrics"]` gives), for reference."""
     env = gym.make("V4CForecast-v0", **env_kwargs)
-    per_episode = []
+    base = env.unwrapped
+    rewards, per_episode, pooled = [], [], []
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
-        rewards = []
         while True:
             obs, reward, terminated, truncated, info = env.step(forecaster.predict(obs))
             rewards.append(reward)
             if terminated or truncated:
                 break
-        per_episode.append({**info["episode_metrics"], "mean_reward": float(np.mean(rewards))})
+        per_episode.append(info["episode_metrics"]["mAP_F"])
+        pooled.append((base.episode_predictions(), base._episode_gt))  # the env keeps the episode's ground truth
     env.close()
-    keys = list(METRICS) + ["mean_reward"]
-    return {k: float(np.nanmean([m[k] for m in per_episode])) for k in keys}
+    pred, gt = pool_episodes(pooled)
+    c = base.config
+    headline = _headline(evaluate_arrays(pred, gt, top_k=c.top_k, max_range_m=c.max_range_m, compat=c.compat))
+    return {**{k: float(headline[k]) for k in METRICS}, "mean_reward": float(np.mean(rewards)),
+            "mean_episode_mAP_F": float(np.nanmean(per_episode)) if np.isfinite(per_episode).any() else float("nan")}  # fmt: skip
 
 
 def write_json(path: Path, value) -> None:
@@ -241,7 +273,7 @@ def main(argv=None) -> dict:
         "MTR": evaluate(policy, args.eval_episodes, seed, val),
         "ConstantVelocity": evaluate(ConstantVelocityForecaster(policy.config.num_modes), args.eval_episodes, seed, val),
     }
-    print(f"evaluation on synthetic:val, {args.eval_episodes} episodes, {args.perception} perception "
+    print(f"evaluation on synthetic:val, {args.eval_episodes} episodes pooled, {args.perception} perception "
           f"({time.perf_counter() - t:.1f} s)")  # fmt: skip
     print(f"{'forecaster':<18}" + "".join(f"{k:>18}" for k in METRICS))
     for name, m in results.items():

@@ -20,7 +20,8 @@ def test_pretrain_finetune_evaluate_then_resume(tmp_path, capsys):
     first = train_mtr.main(TINY_RUN + ["--pretrain-epochs", "1", "--finetune-epochs", "1", "--out-dir", str(out)])
     assert first["progress"] == {"pretrain": 1, "finetune": 1}
     for name in ("MTR", "ConstantVelocity"):
-        assert set(first["results"][name]) == {"mAP_F", "non_linear_mAP_F", "ADE", "FDE", "mean_reward"}
+        assert set(first["results"][name]) == {"mAP_F", "non_linear_mAP_F", "ADE", "FDE", "mean_reward",
+                                               "mean_episode_mAP_F"}  # fmt: skip
         assert 0.0 <= first["results"][name]["mAP_F"] <= 1.0
     assert json.loads((out / "results.json").read_text())["progress"] == first["progress"]
     assert MTRPolicy.load(out / "last.pt").progress == {"pretrain": 1, "finetune": 1}
@@ -87,3 +88,30 @@ def test_help_describes_every_flag(capsys):
     for f in dataclasses.fields(train_mtr.Args):
         assert " ".join(f.metadata["help"].split()) in text, f.name
     assert "(default: many_to_one_past)" in text and "(default: 156)" in text
+
+
+def test_evaluation_pools_the_episodes_into_one_map_f(tiny_scene):
+    import gymnasium as gym
+    import numpy as np
+
+    from baselines.forecasters import ConstantVelocityForecaster
+
+    kwargs = {"scenes": (tiny_scene,), "perception": "valeo4cast", "max_tracks": 32}
+    forecaster = ConstantVelocityForecaster(5)
+    one = train_mtr.evaluate(forecaster, 1, 0, kwargs)
+    assert one["mAP_F"] == one["mean_episode_mAP_F"]  # one episode: the env's own episode mAP_f
+    env = gym.make("V4CForecast-v0", **kwargs)
+    episodes = []
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        done = False
+        while not done:
+            obs, _, done, _, info = env.step(forecaster.predict(obs))
+        episodes.append((env.unwrapped.episode_predictions(), env.unwrapped._episode_gt))
+    pred, gt = train_mtr.pool_episodes(episodes)
+    (p0, g0), (p1, g1) = episodes
+    assert gt.num_frames == g0.num_frames + g1.num_frames and len(gt.frame) == len(g0.frame) + len(g1.frame)
+    np.testing.assert_array_equal(pred.frame, np.concatenate([p0.frame, p1.frame + g0.num_frames]))
+    np.testing.assert_array_equal(gt.frame, np.concatenate([g0.frame, g1.frame + g0.num_frames]))
+    two = train_mtr.evaluate(forecaster, 2, 0, kwargs)
+    assert 0.0 <= two["mAP_F"] <= 1.0 and np.isfinite(two["mean_episode_mAP_F"])
