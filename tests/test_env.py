@@ -381,3 +381,22 @@ def test_map_polylines_are_resampled_evenly_along_their_length():
         t = np.linspace(0, s[-1], 20)
         expected = np.stack([np.interp(t, s, line[:, 0]), np.interp(t, s, line[:, 1])], axis=1)
         np.testing.assert_allclose(got[i], expected, atol=1e-9)
+
+
+def test_targets_can_be_left_out_without_changing_the_episode():
+    from baselines.forecasters import ConstantVelocityForecaster
+
+    cv = ConstantVelocityForecaster(num_modes=5)
+    full = gym.make("V4CForecast-v0", num_scenes=1, include_map=False)
+    lean = gym.make("V4CForecast-v0", num_scenes=1, include_map=False, include_targets=False)
+    (obs_a, info_a), (obs_b, info_b) = full.reset(seed=3), lean.reset(seed=3)
+    assert "targets" in info_a and "targets" not in info_b
+    for _ in range(4):
+        action = cv.predict(obs_a)
+        obs_a, r_a, *_, info_a = full.step(action)
+        obs_b, r_b, *_, info_b = lean.step(action)
+        assert r_a == r_b and "targets" not in info_b
+        for key in obs_a:
+            np.testing.assert_array_equal(obs_a[key], obs_b[key])
+    with pytest.raises(ValueError, match="include_targets must be a bool"):
+        gym.make("V4CForecast-v0", include_targets="no")

@@ -42,6 +42,8 @@ class EnvConfig:
         max_tracks: track slots of the observation and action.
         history_steps: past steps at 10 Hz, the current one included (21 = 2 s + now).
         include_map: whether the observation carries map polylines.
+        include_targets: whether the info carries the finetuning targets (False for evaluation and
+            benchmark runs, which do not train: a step is ~15 % cheaper).
         max_map_polylines, map_points, map_radius_m: the map polylines near the ego.
         reward: "frame_map", the mAP_f of the step's frame (see the class docstring).
         matching_threshold_m: the 2 m of the finetuning strategies.
@@ -57,6 +59,7 @@ class EnvConfig:
     max_tracks: int = 128
     history_steps: int = 21
     include_map: bool = True
+    include_targets: bool = True
     max_map_polylines: int = 256
     map_points: int = 20
     map_radius_m: float = 80.0
@@ -103,8 +106,9 @@ class EnvConfig:
             number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
             if not (number and np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
-        if not isinstance(self.include_map, bool):
-            raise ValueError(f"include_map must be a bool, got {self.include_map!r}")
+        for name in ("include_map", "include_targets"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
 
     @classmethod
     def from_kwargs(cls, **kwargs) -> "EnvConfig":
@@ -180,7 +184,7 @@ class V4CForecastEnv(gym.Env):
 
     Every `reset` and `step` returns, for the observation it returns: `frame`, `sweep`,
     `timestamp_ns`, `num_tracks` (tracks output by the tracker), `overflow` (tracks beyond
-    max_tracks), and `targets[strategy]` for each of `matching.STRATEGIES`: `matched` (max_tracks,)
+    max_tracks), and (with `include_targets`) `targets[strategy]` for each of `matching.STRATEGIES`: `matched` (max_tracks,)
     bool, `gt_class` (max_tracks,) int64 (-1 unmatched), `distance` (max_tracks,) float32 (inf
     unmatched), `future` (max_tracks, 6, 2) float32 and `future_mask` (max_tracks, 6) bool (the 2 Hz
     ground-truth future of the protocol, ego frame), `future_10hz` (max_tracks, 30, 2) and
@@ -479,6 +483,8 @@ class V4CForecastEnv(gym.Env):
             "num_tracks": len(self._tracks),
             "overflow": self._overflow,
         }
+        if not c.include_targets:
+            return info
         scene = self._scene
         # Targets are the protocol's objects: annotated and seen by the LiDAR now.
         candidates = np.flatnonzero(scene.valid[sweep] & (scene.visibility[sweep] > 0))

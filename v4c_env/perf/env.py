@@ -5,7 +5,8 @@ configuration (synthetic scenes, `valeo4cast` perception: about 60-90 detections
 AB3DMOT tracker, the map), driven by random and by constant-velocity actions. Reported: steps per
 second of `step()` alone and with the episode resets counted in (a reset simulates the perception
 of a whole scene), the time of one reset, and the resident memory the environment adds after
-10,000 steps.
+10,000 steps. A last row drives the same scenes with `include_targets=False` (evaluation and
+benchmark runs, which need no finetuning targets).
 """
 
 from __future__ import annotations
@@ -85,6 +86,12 @@ def run(steps: int = STEPS) -> dict:
         }
         results["memory_mb"] = {"env_after_steps": _rss_mb() - before, "steps": steps}
         env.close()
+        lean = gym.make("V4CForecast-v0", num_scenes=NUM_SCENES, scene_cache=NUM_SCENES, include_targets=False)
+        lean.reset(seed=0)
+        for i in range(NUM_SCENES):
+            lean.reset(options={"scene_index": i})
+        results["constant_velocity_no_targets"] = _drive(lean, cv.predict, min(steps, 3000))
+        lean.close()
     finally:
         if affinity:
             os.sched_setaffinity(0, affinity)
@@ -93,7 +100,7 @@ def run(steps: int = STEPS) -> dict:
 
 def format_table(result: dict) -> str:
     rows = [("actions", "steps", "steps/s (step)", "steps/s (with resets)", "reset (s)", "detections/sweep")]
-    for name in ("random", "constant_velocity"):
+    for name in ("random", "constant_velocity", "constant_velocity_no_targets"):
         r = result[name]
         rows.append((name, str(r["steps"]), f"{r['steps_per_s']:.0f}", f"{r['steps_per_s_with_resets']:.0f}",
                      f"{r['reset_s']:.3f}", f"{r['detections_per_sweep']:.0f}"))  # fmt: skip
