@@ -4,6 +4,11 @@ cross-entropy, for every decoder layer, plus the dense future loss of the encode
 The positive mode is the query whose intention point is nearest the ground-truth endpoint (its last
 valid step, as MTR does), so each query learns the futures of its own region; only that query's
 Gaussians and velocities are trained, and the cross-entropy teaches the logits to pick it.
+
+Reductions (a departure from MTR): the NLL and the velocity L1 are averaged over each agent's valid
+future steps, then over agents; MTR sums them over time (so its terms scale with the horizon, 30 or 6
+steps here). The dense future loss of the encoder is an L1 (positions + 0.5 x velocities, the same
+per-step means), not a Gaussian NLL.
 """
 
 from __future__ import annotations

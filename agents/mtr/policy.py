@@ -53,11 +53,15 @@ class MTRPolicy:
             raise ValueError(f"config must be an MTRConfig or a dict, got {type(config).__name__}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+        def number(value) -> bool:
+            return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)) \
+                and bool(np.isfinite(value))  # fmt: skip
+
         for name, value in (("lr", lr), ("grad_clip", grad_clip), ("trajectory_bound_m", trajectory_bound_m)):
-            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
-        if not (isinstance(weight_decay, (int, float)) and weight_decay >= 0):
-            raise ValueError(f"weight_decay must be a number >= 0, got {weight_decay!r}")
+            if not (number(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if not (number(weight_decay) and weight_decay >= 0):
+            raise ValueError(f"weight_decay must be a finite number >= 0, got {weight_decay!r}")
         self.config = config
         self.seed = int(seed)
         self.lr, self.weight_decay, self.grad_clip = float(lr), float(weight_decay), float(grad_clip)
@@ -242,8 +246,23 @@ class MTRPolicy:
             raise ValueError(f"{path} is not an MTRPolicy checkpoint: {error}") from None
         if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
             raise ValueError(f"{path} is not an MTRPolicy checkpoint of version {CHECKPOINT_VERSION}")
-        policy = cls(MTRConfig.from_dict(state["config"]), **state["policy"])
-        policy.model.load_state_dict(state["model"])
+        try:
+            policy = cls(MTRConfig.from_dict(state["config"]), **state["policy"])
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"{path}: bad MTRPolicy checkpoint settings: {error}") from None
+        model_state = state.get("model")
+        if not isinstance(model_state, dict):
+            raise ValueError(f"{path}: the checkpoint has no model state dict")
+        expected = policy.model.state_dict()
+        missing = sorted(set(expected) - set(model_state))
+        unexpected = sorted(set(model_state) - set(expected))
+        shapes = [f"{k}: {tuple(model_state[k].shape)} in the file, {tuple(v.shape)} for its config"
+                  for k, v in expected.items() if k in model_state and tuple(model_state[k].shape) != tuple(v.shape)]  # fmt: skip
+        if missing or unexpected or shapes:
+            problems = ([f"missing keys {missing}"] if missing else []) + ([f"unexpected keys {unexpected}"] if unexpected else []) \
+                + ([f"shape mismatch {'; '.join(shapes)}"] if shapes else [])  # fmt: skip
+            raise ValueError(f"{path}: the model state does not fit the checkpoint's MTRConfig: " + "; ".join(problems))
+        policy.model.load_state_dict(model_state)
         policy.intentions_fitted = bool(state["intentions_fitted"])
         policy.progress.update(state["progress"])
         if state["phase"] is not None:

@@ -313,3 +313,35 @@ def test_phase_switches_keep_progress_and_optimizer(frames, tmp_path):
     state = loaded._optimizer.state_dict()["state"]
     assert loaded.learn(frames[:3], epochs=1, phase="pretrain", log=None) == []
     assert loaded._optimizer.state_dict()["state"].keys() == state.keys() and loaded._phase == "finetune"
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [({"lr": True}, "lr"), ({"grad_clip": False}, "grad_clip"), ({"trajectory_bound_m": float("inf")}, "trajectory_bound_m"),
+     ({"weight_decay": True}, "weight_decay"), ({"weight_decay": float("nan")}, "weight_decay"), ({"lr": "1e-3"}, "lr"),
+     ({"grad_clip": -1.0}, "grad_clip"), ({"weight_decay": -0.1}, "weight_decay")],
+)  # fmt: skip
+def test_loose_policy_numbers_are_checked(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        MTRPolicy(TINY, **kwargs)
+
+
+def test_load_of_a_mismatched_state_dict_names_the_problem(tmp_path):
+    path = tmp_path / "m.pt"
+    MTRPolicy(TINY).save(path)
+    state = torch.load(path, weights_only=True)
+    bigger = dict(state, model=MTRPolicy({**TINY, "d_model": 32}).model.state_dict())
+    torch.save(bigger, tmp_path / "shapes.pt")
+    with pytest.raises(ValueError, match="shape mismatch"):
+        MTRPolicy.load(tmp_path / "shapes.pt")
+    fewer = dict(state, model={k: v for i, (k, v) in enumerate(state["model"].items()) if i})
+    torch.save(fewer, tmp_path / "missing.pt")
+    with pytest.raises(ValueError, match="missing keys"):
+        MTRPolicy.load(tmp_path / "missing.pt")
+    extra = dict(state, model={**state["model"], "bogus.weight": torch.zeros(1)})
+    torch.save(extra, tmp_path / "extra.pt")
+    with pytest.raises(ValueError, match=r"unexpected keys \['bogus.weight'\]"):
+        MTRPolicy.load(tmp_path / "extra.pt")
+    torch.save(dict(state, policy={**state["policy"], "lr": -1.0}), tmp_path / "lr.pt")
+    with pytest.raises(ValueError, match="lr must be"):
+        MTRPolicy.load(tmp_path / "lr.pt")
