@@ -148,8 +148,9 @@ class V4CForecastEnv(gym.Env):
     ## Observation Space
 
     `Dict`, everything in the ego frame of the current sweep (x forward, y left), padded with masks,
-    never NaN; tracks are sorted nearest to the ego first. Features are `FEATURES` = x, y, heading,
-    vx, vy, length, width, height.
+    never NaN; tracks are sorted nearest to the ego first and fill slots 0..n-1 (map polylines too,
+    nearest first), padding after them. Features are `FEATURES` = x, y, heading, vx, vy, length,
+    width, height.
 
     - `tracks` (max_tracks, history_steps, 8) float32, oldest step first, the last one now;
       `tracks_mask` (max_tracks, history_steps) int8: the track has a box at that step (detected or
