@@ -64,7 +64,9 @@ def test_spaces_and_observations_match():
     n = int(obs["track_valid"].sum())
     assert n == min(info["num_tracks"], 48)
     # Padded slots are zero and their masks empty; live ones are sorted nearest first.
-    assert not obs["tracks_mask"][n:].any() and not obs["tracks"][n:].any()
+    assert obs["track_valid"][:n].all() and not obs["tracks_mask"][n:].any() and not obs["tracks"][n:].any()
+    m = int(obs["map_mask"].any(axis=1).sum())
+    assert m > 0 and obs["map_mask"][:m].any(axis=1).all()  # polylines first, padding after
     dist = np.linalg.norm(obs["tracks"][:n, -1, :2], axis=1)
     assert np.all(np.diff(dist) >= -1e-4)
     assert obs["tracks_mask"][:n, -1].all()
