@@ -5,7 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agents.mtr.data import collect_frames
 from agents.mtr.intention import NUM_GROUPS, endpoints, fit_intentions, kmeans
+from v4c_env.taxonomy import GROUPS
+from v4c_env.worlds import synthetic
 
 
 def _blobs(seed=0):
@@ -52,6 +55,26 @@ def test_endpoints_are_full_futures_in_agent_frame(frames):
     assert xy.shape == (full, 2) and groups.shape == (full,)
     # A 3 s endpoint of a vehicle in its own frame lies ahead of it, not tens of metres behind.
     assert np.all(np.abs(xy) < 60)
+
+
+def test_moving_vehicle_endpoints_lie_ahead_in_the_agent_frame():
+    """With a track history (frames after the first: the scene's first sweep has no motion yet), the
+    endpoints of moving vehicles lie ahead (x > |y|) at their displacement's distance from the agent."""
+    scene = synthetic.generate_scene("train", 0, synthetic.SyntheticWorldConfig(num_sweeps=41))
+    frames = collect_frames(1, "many_to_one_past", seed=0, scenes=(scene,), perception="valeo4cast", max_tracks=32,
+                            max_map_polylines=8)[1:]  # fmt: skip
+    xy, groups = endpoints(frames)
+    moving = (groups == GROUPS.index("vehicle")) & (np.linalg.norm(xy, axis=1) > 5)
+    assert moving.sum() >= 5
+    assert (xy[moving, 0] > np.abs(xy[moving, 1])).mean() >= 0.8
+    # distances are those of the futures from the tracks' current positions (origin at the agent)
+    dist = []
+    for f in frames:
+        full = f.targets["matched"] & f.targets["future_mask"].all(axis=1)
+        last = np.array([np.flatnonzero(m)[-1] for m in f.obs["tracks_mask"][full].astype(bool)], dtype=np.int64)
+        now = f.obs["tracks"][full][np.arange(full.sum()), last, :2]
+        dist.append(np.linalg.norm(f.targets["future"][full][:, -1] - now, axis=1))
+    np.testing.assert_allclose(np.linalg.norm(xy, axis=1), np.concatenate(dist), atol=1e-3)
 
 
 def test_fit_intentions_per_group(frames):

@@ -8,7 +8,7 @@ import pytest
 import torch
 from mtr_tiny import TINY
 
-from agents.mtr.data import collect_frames
+from agents.mtr.data import collate, collect_frames
 from agents.mtr.policy import MTRPolicy
 from v4c_env.taxonomy import ALWAYS_STATIC_MASK
 
@@ -171,13 +171,23 @@ def test_bad_learn_arguments(frames):
 
 def test_dense_10hz_policy_trains_and_acts(frames, env_kwargs):
     policy = MTRPolicy({**TINY, "dense_10hz": True}, seed=0)
-    history = policy.learn(frames[:3], epochs=1, batch_size=3, log=None)
-    assert np.isfinite(history[0]["total"])
+    before = [p.detach().clone() for p in policy.model.parameters()]
+    history = policy.learn(frames[:3], epochs=2, batch_size=3, log=None)
+    assert all(np.isfinite(h["total"]) for h in history)
+    assert any(not torch.equal(a, b) for a, b in zip(before, policy.model.parameters()))
+    batch = collate(frames[:1])
+    out = policy.model(batch, batch["matched"] & batch["track_valid"])
+    assert out["layers"][-1]["mean"].shape[2] == 30 and out["dense"].shape[1] == 30  # 10 Hz outputs
+    target, mask = policy._targets(batch, out)
+    assert target.shape[1] == 30 and mask.shape[1] == 30  # trained on the 10 Hz futures
     env = gym.make("V4CForecast-v0", **env_kwargs)
     obs, _ = env.reset(seed=0)
     action = policy.predict(obs)
-    assert env.action_space.contains(action)
-    env.step(action)
+    assert env.action_space.contains(action) and action["trajectories"].shape[2] == 6
+    live = obs["track_valid"].astype(bool)
+    assert (action["scores"][live] > 0).any(axis=1).all()
+    _, reward, *_ = env.step(action)
+    assert 0.0 <= reward <= 1.0
 
 
 def test_seeded_weights_leave_the_global_generator_alone():
