@@ -252,7 +252,7 @@ def _agent_frame(xy, origin, heading):
 
 
 @pytest.mark.parametrize("dense", [False, True])
-def test_action_is_the_true_future_in_the_ego_frame(frames, env_kwargs, monkeypatch, dense):
+def test_action_is_the_true_future_in_the_ego_frame(env_kwargs, monkeypatch, dense):
     """A decoder that outputs the true future (agent frame) must give back the ego-frame target."""
     policy = MTRPolicy({**TINY, "dense_10hz": dense}, seed=0)
     env = gym.make("V4CForecast-v0", **env_kwargs)
