@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from v4c_env.scene import forecast_frames
+from v4c_env.scene import forecast_frames, wrap_angle
 from v4c_env.taxonomy import CATEGORIES, CATEGORY_TO_ID
 from v4c_env.worlds import synthetic
 from v4c_env.worlds.stats import world_stats
@@ -109,6 +109,21 @@ def test_traffic_moves_like_traffic(val_scenes):
     assert speeds.max() < 20.0  # urban speeds
     assert np.percentile(accel, 99.9) < 9.0  # bounded braking
     assert (speeds > 3).mean() > 0.1
+
+
+
+def test_moving_vehicles_face_their_motion_at_every_sweep(val_scenes):
+    """Headings follow the route from the first sweep to the last (route ends included)."""
+    veh = CATEGORY_TO_ID["REGULAR_VEHICLE"]
+    for scene in val_scenes[:4]:
+        cols = np.flatnonzero(scene.class_ids == veh)
+        step = scene.boxes[1:, cols, :2] - scene.boxes[:-1, cols, :2]
+        moving = scene.valid[1:, cols] & scene.valid[:-1, cols] & (np.linalg.norm(step, axis=-1) > 0.3)
+        motion = np.arctan2(step[..., 1], step[..., 0])
+        error = np.abs(wrap_angle(scene.boxes[:-1, cols, 6] - motion))[moving]
+        assert moving[0].any() and (error < 0.3).mean() > 0.99
+        first = np.abs(wrap_angle(scene.boxes[0, cols, 6] - motion[0]))[moving[0]]
+        assert (first < 0.3).mean() > 0.95  # sweep 0 once faced the previous route's end
 
 
 def test_mean_speeds_match_real_logs(val_stats, av2_scenes):

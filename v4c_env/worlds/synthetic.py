@@ -525,6 +525,10 @@ def _simulate(agents: _Agents, city: City, config: SyntheticWorldConfig, rng, sc
     start = np.concatenate([[0], np.cumsum(count)[:-1]])
     flat = np.concatenate(paths)
     tangent = np.gradient(flat, axis=0)
+    # np.gradient's central differences straddle two paths at their ends: one-sided there instead.
+    first, last = start, start + count - 1
+    tangent[first] = flat[first + 1] - flat[first]
+    tangent[last] = flat[last] - flat[last - 1]
     heading_flat = np.arctan2(tangent[:, 1], tangent[:, 0])
     speed_limit = _curve_speed_limits(flat, start, count)
 
