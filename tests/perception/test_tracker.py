@@ -447,8 +447,8 @@ def test_thousands_of_boxes_in_a_sweep():
 
 
 def test_config_validation():
-    for kwargs in ({"iou_threshold": -0.1}, {"iou_threshold": float("nan")}, {"max_age": 0},
-                   {"max_gap": -1}, {"history": 0}, {"sweep_hz": 0.0}, {"max_age": 2.5},
+    for kwargs in ({"iou_threshold": -0.1}, {"iou_threshold": 0.0}, {"iou_threshold": float("nan")},
+                   {"max_age": 0}, {"max_gap": -1}, {"history": 0}, {"sweep_hz": 0.0}, {"max_age": 2.5},
                    {"iou_threshold": "0.1"}, {"sweep_hz": None}):
         with pytest.raises(ValueError, match="TrackerConfig"):
             TrackerConfig(**kwargs)

@@ -70,7 +70,7 @@ class TrackerConfig:
     """Parameters of AB3DMOT as the seed runs it.
 
     Attributes:
-        iou_threshold: a greedy match with 3-D IoU below this is dropped (0.1).
+        iou_threshold: a greedy match with 3-D IoU below this is dropped (0.1; must be > 0).
         max_age: a track unmatched for this many sweeps in a row ends (3).
         max_gap: longest gap (sweeps) filled by interpolation when a track is matched again; 0
             disables it. A surviving track misses at most max_age - 1 sweeps, so 2 fills every gap.
@@ -88,8 +88,10 @@ class TrackerConfig:
         for name in ("iou_threshold", "sweep_hz"):
             if not isinstance(getattr(self, name), (int, float, np.number)) or isinstance(getattr(self, name), bool):
                 raise ValueError(f"TrackerConfig.{name} must be a number, got {getattr(self, name)!r}")
-        if not (np.isfinite(self.iou_threshold) and 0.0 <= self.iou_threshold <= 1.0):
-            raise ValueError(f"TrackerConfig.iou_threshold must be in [0, 1], got {self.iou_threshold}")
+        # 0 would let a detection match any track of its class however far (IoU 0 >= 0); the
+        # batched backend looks for matches among overlapping boxes only.
+        if not (np.isfinite(self.iou_threshold) and 0.0 < self.iou_threshold <= 1.0):
+            raise ValueError(f"TrackerConfig.iou_threshold must be in (0, 1], got {self.iou_threshold}")
         for name, low in (("max_age", 1), ("max_gap", 0), ("history", 1)):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
