@@ -14,12 +14,10 @@ from v4c_env.perception import tracker as tracker_module
 from v4c_env.perception.detections import Detections
 from v4c_env.perception.interpolation import fill_gap, interpolate_boxes
 from v4c_env.perception.tracker import (
-    P0,
     SweepTracks,
     Tracker,
     TrackerConfig,
     greedy_match,
-    kalman_gain,
     orientation_correction,
     run_tracker,
     wrap_angle,
@@ -484,18 +482,6 @@ def test_wrap_angle_is_identity_in_range():
     assert wrap_angle(x) is x or np.array_equal(wrap_angle(x), x)
     np.testing.assert_allclose(wrap_angle(np.array([math.pi, 3 * math.pi, -7.0])),
                                [-math.pi, -math.pi, -7.0 + 2 * math.pi])
-
-
-def test_kalman_gain_general_path_matches_inverse():
-    rng = np.random.default_rng(0)
-    a = rng.normal(size=(6, 7, 7))
-    S = a @ np.swapaxes(a, 1, 2) + np.eye(7)
-    pht = rng.normal(size=(6, 10, 7))
-    np.testing.assert_allclose(kalman_gain(pht, S), pht @ np.linalg.inv(S), atol=1e-10)
-    diag = np.broadcast_to(np.diag(P0[:7, :7]) + 1.0, (6, 7))
-    S_diag = np.zeros((6, 7, 7))
-    S_diag[:, np.arange(7), np.arange(7)] = diag
-    np.testing.assert_allclose(kalman_gain(pht, S_diag), pht @ np.linalg.inv(S_diag), atol=1e-14)
 
 
 def test_greedy_match_takes_best_pairs_first():

@@ -371,27 +371,6 @@ def _first_occurrence(values: np.ndarray, size: int) -> np.ndarray:
     return first[values] == position
 
 
-def kalman_gain(pht: np.ndarray, S: np.ndarray) -> np.ndarray:
-    """K = P H^T S^-1 for stacks of filters, without forming S^-1.
-
-    AB3DMOT's model is block diagonal: x, y and z each couple only with their own velocity, and
-    theta, l, w, h with nothing, so the observed block of P, hence S = H P H^T + R, stays diagonal
-    and the gain is a division. Any other S (another model, or a user's P) takes the stacked
-    solve S^T K^T = (P H^T)^T.
-
-    Args:
-        pht: (k, dim_x, dim_z) P H^T.
-        S: (k, dim_z, dim_z) innovation covariances.
-
-    Returns:
-        (k, dim_x, dim_z) gains.
-    """
-    diag = np.diagonal(S, axis1=1, axis2=2)
-    if np.count_nonzero(S) == np.count_nonzero(diag):
-        return pht / diag[:, None, :]
-    return np.linalg.solve(np.swapaxes(S, 1, 2), np.swapaxes(pht, 1, 2)).swapaxes(1, 2)
-
-
 def _validate(detections: Detections, sweep: int, last_timestamp: int | None) -> tuple:
     """Checked (boxes (m, 7), class_ids (m,), scores (m,), timestamp) of one sweep's detections.
 
