@@ -17,6 +17,7 @@ from v4c_env.perception.boxes import (
     iou_3d,
     overlapping_pairs,
     paired_bev_intersection_area,
+    paired_bev_iou,
     paired_iou_3d,
 )
 
@@ -165,6 +166,8 @@ def test_matrix_matches_pairs_and_prefilter_is_complete():
     ia, ib = np.meshgrid(np.arange(n), np.arange(m), indexing="ij")
     dense = paired_iou_3d(a[ia.ravel()], b[ib.ravel()]).reshape(n, m)
     np.testing.assert_allclose(full, dense, atol=1e-12)
+    dense_bev = paired_bev_iou(a[ia.ravel()], b[ib.ravel()]).reshape(n, m)
+    np.testing.assert_allclose(bev_iou(a, b), dense_bev, atol=1e-12)
     area = bev_intersection_area(a, b)
     expected = np.array([[shapely_area(x, y) for y in b] for x in a])
     np.testing.assert_allclose(area, expected, atol=TOL)
