@@ -7,8 +7,10 @@ animates it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from v4c_env.scene import LANE_TYPES, MARK_TYPES, Polylines, SceneMap
@@ -67,31 +69,19 @@ class City:
 
     def scene_map(self) -> SceneMap:
         """The AV2-style vector map: lanes cut into segments of about 20 m, as AV2 maps are."""
-        centres, lefts, rights, inter, succ_lists, l_mark, r_mark = [], [], [], [], [], [], []
-        first_segment, last_segment = {}, {}
-        pieces_of = {}
+        counts = np.array([len(lane.points) for lane in self.lanes], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        # The lengths stay numpy's (pairwise summation): they decide how many pieces a lane has.
+        n_pieces = np.array([max(1, int(round(_length(lane.points) / 20.0))) for lane in self.lanes], dtype=np.int64)
+        centres, lefts, rights = _lane_pieces(
+            np.concatenate([lane.points for lane in self.lanes]), starts, counts, n_pieces, 10, LANE_WIDTH_M / 2
+        )
+        first_segment = np.concatenate([[0], np.cumsum(n_pieces)[:-1]])
+        pieces_of = [list(range(a, a + k)) for a, k in zip(first_segment.tolist(), n_pieces.tolist())]
+        succ_lists = [[p + 1] if p != pieces[-1] else [] for pieces in pieces_of for p in pieces]
         for li, lane in enumerate(self.lanes):
-            n_pieces = max(1, int(round(_length(lane.points) / 20.0)))
-            cuts = np.linspace(0, len(lane.points) - 1, n_pieces + 1).round().astype(int)
-            ids = []
-            for a, b in zip(cuts[:-1], cuts[1:]):
-                piece = _resample(lane.points[a : b + 1], 10)
-                normal = _left_normals(piece) * (LANE_WIDTH_M / 2)
-                ids.append(len(centres))
-                centres.append(piece)
-                lefts.append(piece + normal)
-                rights.append(piece - normal)
-                inter.append(lane.is_intersection)
-                l_mark.append(MARK_TYPES.index(lane.left_mark))
-                r_mark.append(MARK_TYPES.index(lane.right_mark))
-                succ_lists.append([])
-            for x, y in zip(ids[:-1], ids[1:]):
-                succ_lists[x].append(y)
-            first_segment[li], last_segment[li] = ids[0], ids[-1]
-            pieces_of[li] = ids
-        for li, lane in enumerate(self.lanes):
-            succ_lists[last_segment[li]].extend(first_segment[s] for s in lane.successors)
-        n = len(centres)
+            succ_lists[pieces_of[li][-1]].extend(int(first_segment[s]) for s in lane.successors)
+        n = len(succ_lists)
         width = max((len(s) for s in succ_lists), default=1)
         successors = np.full((n, max(width, 1)), -1, dtype=np.int32)
         for i, s in enumerate(succ_lists):
@@ -102,11 +92,15 @@ class City:
             for side, arr in ((lane.left, left), (lane.right, right)):
                 if side >= 0 and len(pieces_of[side]) == len(pieces_of[li]):
                     arr[pieces_of[li]] = pieces_of[side]
+
+        def of_lanes(values) -> np.ndarray:
+            return np.repeat(np.array(values), n_pieces)
+
         return SceneMap(
-            lanes=Polylines.from_list(centres, [LANE_TYPES.index("VEHICLE")] * n),
-            lane_left_boundaries=Polylines.from_list(lefts, l_mark),
-            lane_right_boundaries=Polylines.from_list(rights, r_mark),
-            lane_is_intersection=np.array(inter, dtype=bool),
+            lanes=_polylines(centres, of_lanes([LANE_TYPES.index("VEHICLE")] * len(self.lanes))),
+            lane_left_boundaries=_polylines(lefts, of_lanes([MARK_TYPES.index(la.left_mark) for la in self.lanes])),
+            lane_right_boundaries=_polylines(rights, of_lanes([MARK_TYPES.index(la.right_mark) for la in self.lanes])),
+            lane_is_intersection=of_lanes([la.is_intersection for la in self.lanes]).astype(bool),
             lane_successors=successors,
             lane_left_neighbor=left,
             lane_right_neighbor=right,
@@ -116,35 +110,141 @@ class City:
         )
 
 
+def _polylines(xy: np.ndarray, kinds: np.ndarray) -> Polylines:
+    """Polylines of (K, P, 2) points, every one P points long."""
+    points = np.zeros(xy.shape[:2] + (3,))
+    points[..., :2] = xy
+    return Polylines(points, np.ones(xy.shape[:2], dtype=bool), kinds.astype(np.int16))
+
+
 def _length(points: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
 
 
-def _resample(points: np.ndarray, num: int) -> np.ndarray:
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    target = np.linspace(0, s[-1], num)
-    return np.stack([np.interp(target, s, points[:, k]) for k in range(2)], axis=1)
+# The polyline kernels below are plain loops compiled by numba that round as the numpy calls they
+# replace do (np.linalg.norm of 2-vectors, np.cumsum, np.linspace, np.arange, np.interp, np.gradient);
+# tests/worlds/test_city.py holds them to those calls.
+
+
+@numba.njit(cache=True)
+def _interp_sorted(x, xp, fp):
+    """np.interp(x, xp, fp) for increasing x (a merge instead of numpy's binary searches)."""
+    out = np.empty(x.size)
+    j, last = 0, xp.size - 1
+    for i in range(x.size):
+        while j < last and xp[j + 1] <= x[i]:
+            j += 1
+        if x[i] < xp[0]:
+            out[i] = fp[0]
+        elif x[i] > xp[last]:
+            out[i] = fp[last]
+        elif j == last or xp[j] == x[i]:
+            out[i] = fp[j]
+        else:
+            slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+            out[i] = slope * (x[i] - xp[j]) + fp[j]
+    return out
+
+
+@numba.njit(cache=True)
+def _arc_length(points):
+    """(P,) distance along the polyline (P, 2) from its first point."""
+    s = np.empty(points.shape[0])
+    s[0] = 0.0
+    for i in range(1, points.shape[0]):
+        dx, dy = points[i, 0] - points[i - 1, 0], points[i, 1] - points[i - 1, 1]
+        s[i] = s[i - 1] + math.sqrt(dx * dx + dy * dy)
+    return s
+
+
+@numba.njit(cache=True)
+def _resample_at(points, s, target):
+    """(K, 2) points at distances `target` along the polyline `points` (P, 2) of arc length s (P,)."""
+    out = np.empty((target.size, 2))
+    out[:, 0] = _interp_sorted(target, s, np.ascontiguousarray(points[:, 0]))
+    out[:, 1] = _interp_sorted(target, s, np.ascontiguousarray(points[:, 1]))
+    return out
+
+
+@numba.njit(cache=True)
+def _resample(points, num):
+    """`num` points evenly spaced along the polyline (P, 2), its two ends included."""
+    s = _arc_length(points)
+    step = s[-1] / (num - 1)
+    target = np.empty(num)
+    for i in range(num):
+        target[i] = i * step if step != 0 else i / (num - 1) * s[-1]
+    target[-1] = s[-1]
+    return _resample_at(points, s, target)
+
+
+@numba.njit(cache=True)
+def _resample_by_spacing(points, spacing):
+    keep = np.ones(points.shape[0], dtype=np.bool_)
+    for i in range(1, points.shape[0]):
+        dx, dy = points[i, 0] - points[i - 1, 0], points[i, 1] - points[i - 1, 1]
+        keep[i] = math.sqrt(dx * dx + dy * dy) > 1e-9
+    points = points[keep]
+    if points.shape[0] < 2:
+        out = np.empty((2, 2))
+        out[0], out[1] = points[0], points[0]
+        return out
+    s = _arc_length(points)
+    n = math.ceil(s[-1] / spacing)
+    extra = s[-1] - (n - 1) * spacing > 1e-6
+    target = np.empty(n + extra)
+    for i in range(n):
+        target[i] = i * spacing
+    if extra:
+        target[n] = s[-1]
+    return _resample_at(points, s, target)
 
 
 def resample_by_spacing(points: np.ndarray, spacing: float) -> np.ndarray:
-    """Points along the polyline every `spacing` metres (the last point kept; at least two points)."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-9])
-    points, seg = points[keep], seg[seg > 1e-9]
-    if len(points) < 2:
-        return np.repeat(points[:1], 2, axis=0)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    target = np.arange(0.0, s[-1], spacing)
-    if s[-1] - target[-1] > 1e-6:
-        target = np.append(target, s[-1])
-    return np.stack([np.interp(target, s, points[:, k]) for k in range(2)], axis=1)
+    """Points along the polyline (P, 2) every `spacing` metres (the last point kept; at least two
+    points)."""
+    return _resample_by_spacing(np.ascontiguousarray(points, dtype=np.float64), float(spacing))
 
 
-def _left_normals(points: np.ndarray) -> np.ndarray:
-    tangent = np.gradient(points, axis=0)
-    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
-    return np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+@numba.njit(cache=True)
+def _lane_pieces(flat, start, count, n_pieces, num, half_width):
+    """Each lane (flat[start[i] : start[i] + count[i]], (P, 2)) cut into n_pieces[i] pieces of about
+    equal point counts, each resampled to `num` points: centres, left and right boundaries `half_width`
+    to either side, each (sum(n_pieces), num, 2)."""
+    total = n_pieces.sum()
+    centres = np.empty((total, num, 2))
+    lefts = np.empty((total, num, 2))
+    rights = np.empty((total, num, 2))
+    k = 0
+    for lane in range(start.size):
+        points = flat[start[lane] : start[lane] + count[lane]]
+        step = (count[lane] - 1) / n_pieces[lane]
+        for p in range(n_pieces[lane]):
+            a = _round_half_even(p * step)
+            b = count[lane] - 1 if p + 1 == n_pieces[lane] else _round_half_even((p + 1) * step)
+            piece = _resample(points[a : b + 1], num)
+            centres[k] = piece
+            for i in range(num):
+                lo, hi = max(i - 1, 0), min(i + 1, num - 1)
+                # np.gradient: central differences inside, one-sided at the ends.
+                tx = (piece[hi, 0] - piece[lo, 0]) / (2.0 if hi - lo == 2 else 1.0)
+                ty = (piece[hi, 1] - piece[lo, 1]) / (2.0 if hi - lo == 2 else 1.0)
+                norm = max(math.sqrt(tx * tx + ty * ty), 1e-9)
+                nx, ny = -(ty / norm) * half_width, (tx / norm) * half_width
+                lefts[k, i, 0], lefts[k, i, 1] = piece[i, 0] + nx, piece[i, 1] + ny
+                rights[k, i, 0], rights[k, i, 1] = piece[i, 0] - nx, piece[i, 1] - ny
+            k += 1
+    return centres, lefts, rights
+
+
+@numba.njit(cache=True)
+def _round_half_even(x):
+    """np.round of x >= 0, as an int."""
+    r = math.floor(x)
+    d = x - r
+    if d > 0.5 or (d == 0.5 and r % 2 == 1):
+        r += 1
+    return int(r)
 
 
 def _bezier(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:

@@ -30,14 +30,15 @@ from v4c_env.worlds.lidar import lidar_points
 from v4c_env.worlds.traffic import (
     HOLD_PED_SIGNAL,
     HOLD_TIMED,
+    PATH_STEP_M,
     curve_speed_limits,
     flat_table,
-    nearest_leaders,
-    wait_gaps,
+    idm_advance,
+    obstacle_gaps,
+    place_agents,
 )
 
 SPLITS = ("train", "val", "test")
-PATH_STEP_M = 0.5
 
 # (mean length, width, height) and relative spread of each class, from AV2 annotation statistics.
 CLASS_SIZES: dict[str, tuple[float, float, float]] = {
@@ -540,18 +541,9 @@ class _Paths:
         heading = np.arctan2(tangent[:, 1], tangent[:, 0])
         return _Paths(flat, start, count, heading, curve_speed_limits(flat, start, count, PATH_STEP_M))
 
-    def place(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 2) positions and (N,) headings at path positions s (N,) metres."""
-        u = np.clip(s / PATH_STEP_M, 0, self.count - 1.000001)
-        i0 = np.floor(u).astype(int)
-        f = (u - i0)[:, None]
-        g = self.start + i0
-        return self.flat[g] * (1 - f) + self.flat[g + 1] * f, self.heading[g + (f[:, 0] > 0.5)]
-
-    def limit(self, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
-        """(R,) speed limit of agents `rows` at their path positions s (R,)."""
-        point = np.clip((s / PATH_STEP_M).astype(int), 0, self.count[rows] - 1)
-        return self.speed_limit[self.start[rows] + point]
+    def arrays(self) -> tuple:
+        """(flat, start, count, heading, speed_limit), the form the traffic kernels take."""
+        return self.flat, self.start, self.count, self.heading, self.speed_limit
 
 
 def _simulate(agents: _Agents, city: City, config: SyntheticWorldConfig, rng, scene_id: str) -> Scene:
@@ -560,10 +552,12 @@ def _simulate(agents: _Agents, city: City, config: SyntheticWorldConfig, rng, sc
     T = config.num_sweeps
     size = np.array(agents.size)
     rows = np.nonzero([p is not None and f is None for p, f in zip(agents.path, agents.follow)])[0]
-    followers = [(i, *agents.follow[i]) for i in range(n) if agents.follow[i] is not None]
+    follow = [(i, *agents.follow[i]) for i in range(n) if agents.follow[i] is not None]
+    follow_rows, follow_leaders = (np.array([f[k] for f in follow], dtype=np.int64) for k in (0, 1))
+    followers = (follow_rows, follow_leaders, *(np.array([f[k] for f in follow], dtype=np.float64) for k in (2, 3)))
     standing = np.array([p is None for p in agents.path])
-    paths = _Paths.of(agents)
-    path_end = (paths.count - 1) * PATH_STEP_M
+    paths = _Paths.of(agents).arrays()
+    path_end = (paths[2] - 1) * PATH_STEP_M
     signals = (rng.uniform(0, 60, len(city.nodes)), rng.uniform(*config.signal_cycle_s, len(city.nodes)))
     waits = (flat_table(agents.stops, 3), flat_table(agents.holds, 4))
     pointers, waited = np.zeros((n, 2), dtype=np.int64), np.zeros(n)
@@ -572,54 +566,23 @@ def _simulate(agents: _Agents, city: City, config: SyntheticWorldConfig, rng, sc
     v = np.array(agents.v, float)
     v0 = np.array(agents.v0, float)
     yields = np.array(agents.yields)[rows]
-    static_pose = np.array(agents.pose)
-    jitter = np.array(agents.jitter)[:, None]
+    static_pose = np.array(agents.pose).reshape(n, 3)
+    jitter = np.array(agents.jitter, float)
     drift = np.zeros((n, 2))
-    xy_hist, yaw_hist, vel_hist = np.zeros((T, n, 2)), np.zeros((T, n)), np.zeros((T, n, 2))
+    history = (np.zeros((T, n, 2)), np.zeros((T, n)), np.zeros((T, n, 2)))
     for t in range(T):
-        for i, leader, ds, _ in followers:
-            s[i] = s[leader] + ds
-            v[i] = v[leader]
-        xy, yaw = paths.place(s)
-        for i, _, _, lateral in followers:
-            xy[i] = xy[i] + lateral * np.array([np.sin(yaw[i]), -np.cos(yaw[i])])  # to the right
-        drift = 0.9 * drift + rng.normal(0, 1, (n, 2)) * jitter
-        xy[standing] = static_pose[standing, :2] + drift[standing]
-        yaw[standing] = static_pose[standing, 2]
-        xy_hist[t], yaw_hist[t] = xy, yaw
-        if t:
-            vel_hist[t] = (xy - xy_hist[t - 1]) / SWEEP_DT_S
-
+        noise = rng.normal(0, 1, (n, 2))
+        place_agents(t, s, v, followers, paths, standing, static_pose, jitter, noise, drift, history, SWEEP_DT_S)
         # IDM for the path followers: the nearest obstacle is a leader, a wait, a red signal or the
         # end of the route.
-        gap = path_end[rows] - s[rows] + 1.0
-        lead_v = np.zeros(len(rows))
-        if yields.any():
-            g_leader, v_leader = nearest_leaders(rows[yields], xy, yaw, v, size)
-            better = g_leader < gap[yields]
-            gap[yields] = np.where(better, g_leader, gap[yields])
-            lead_v[yields] = np.where(better, v_leader, 0.0)
-        wait_gaps(rows, s, v, size[:, 0], t * SWEEP_DT_S, SWEEP_DT_S, *signals, *waits, pointers, waited, gap, lead_v)
-        v[rows] = _idm_speed(v[rows], v0[rows], paths.limit(rows, s[rows]), gap, lead_v)
-        s[rows] = np.minimum(s[rows] + v[rows] * SWEEP_DT_S, path_end[rows])
+        gap, lead_v, ratio = obstacle_gaps(
+            t, SWEEP_DT_S, rows, yields, s, v, v0, size, path_end, paths, history, signals, *waits, pointers, waited
+        )
+        idm_advance(rows, s, v, v0, path_end, gap, lead_v, ratio**4, SWEEP_DT_S)
 
+    xy_hist, yaw_hist, vel_hist = history
     vel_hist[0] = vel_hist[1] if T > 1 else 0.0
     return _assemble(agents, city, config, rng, scene_id, xy_hist, yaw_hist, vel_hist, size)
-
-
-def _idm_speed(v: np.ndarray, v0: np.ndarray, limit: np.ndarray, gap: np.ndarray, lead_v: np.ndarray) -> np.ndarray:
-    """(R,) speeds after one sweep of the Intelligent Driver Model, with parameters for vehicles
-    (desired speed over 3 m/s) and for pedestrians and slow riders."""
-    desired = np.maximum(np.minimum(v0, limit), 0.5)
-    vehicle = v0 > 3.0
-    a_max = np.where(vehicle, 1.5, 1.0)
-    b_comf = np.where(vehicle, 2.0, 1.5)
-    s_min = np.where(vehicle, 2.0, 0.5)
-    headway = np.where(vehicle, 1.4, 0.6)
-    star = s_min + np.maximum(0.0, v * headway + v * (v - lead_v) / (2 * np.sqrt(a_max * b_comf)))
-    acc = a_max * (1 - (v / desired) ** 4 - (star / np.maximum(gap, 0.05)) ** 2)
-    acc = np.clip(acc, -8.0, a_max)
-    return np.maximum(v + acc * SWEEP_DT_S, 0.0)
 
 
 # --------------------------------------------------------------------------------------------
