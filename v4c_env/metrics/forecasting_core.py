@@ -10,12 +10,9 @@ rounded figure. Distances use `np.vecdot`, which calls the same BLAS dot kernel 
 in the last bit); per-agent errors are summed left to right as `np.mean` does for six values; AP,
 the cell means and the rounding to 3 decimals call the same numpy functions on the same arrays.
 
-Speed. Everything is vectorised except the greedy assignment, which is inherently sequential in score
-order. It is resolved in parallel rounds over a sparse candidate graph (pairs closer than 4 m, found
-with a spatial hash): a prediction is final once it is the highest-priority unresolved prediction
-that can still take the ground truth it wants, which is exactly what the sequential greedy would
-give it; every round settles at least the top prediction of every conflict cluster, and in practice
-two or three rounds settle everything.
+Speed. Gathering, candidate pairs (closer than the largest threshold; a spatial hash for many
+frames at once) and the pair errors are vectorised; the greedy matching, which is sequential in
+score order, and the AP, ADE and FDE of every cell are plain compiled loops (`forecasting_kernels`).
 """
 
 from __future__ import annotations
@@ -35,7 +32,6 @@ from v4c_env.metrics.forecasting_arrays import (
     NUM_DECIMALS,
     NUM_PROFILES,
     NUM_RECALL_SAMPLES,
-    NUM_THRESHOLDS,
     TIME_DELTA_S,
     TP_THRESHOLD_INDEX,
     ForecastingResult,
@@ -43,8 +39,11 @@ from v4c_env.metrics.forecasting_arrays import (
     PredictionArrays,
     norm2,
 )
+from v4c_env.metrics.forecasting_kernels import score_cells
 from v4c_env.taxonomy import MEAN_SPEED_BY_ID, NUM_CLASSES
 
+_RECALL_POINTS = np.linspace(0, 1, NUM_RECALL_SAMPLES)
+_THRESHOLDS = np.array(DISTANCE_THRESHOLDS_M)
 _CELL = 4.5  # spatial-hash cell (m), > the largest threshold so that rounding never loses a pair
 
 
@@ -191,127 +190,6 @@ def _hashed_pairs(p_key, p_xy, g_key, g_xy, ref_xy_p, ref_xy_g, max_dist):
     return ep[keep], eg[keep], ed[keep]
 
 
-def _greedy(pnode, gnode, rank, dist, gidx, num_pnodes, num_gnodes):
-    """Sequential greedy assignment by priority, resolved in parallel rounds.
-
-    Each prediction node, in increasing `rank`, takes its nearest untaken candidate (ties: lowest
-    `gidx`). Only candidates within the threshold are given, which is equivalent: the official
-    nearest untaken ground truth is matched only when it is within the threshold.
-
-    Args:
-        pnode, gnode: (E,) int64 node ids of each candidate edge.
-        rank: (E,) int64 priority of the edge's prediction (unique per prediction node).
-        dist, gidx: (E,) distance and ground-truth order of each edge.
-
-    Returns:
-        (num_pnodes,) int64: the index of the winning edge of each prediction node, or -1.
-    """
-    won = np.full(num_pnodes, -1, dtype=np.int64)
-    if len(pnode) == 0:
-        return won
-    # Edges of a prediction node, contiguous, nearest first (ties: the earlier ground truth).
-    order = np.lexsort((gidx, dist, pnode))
-    edge = order
-    pn, gn, rk = pnode[order], gnode[order], rank[order]
-    resolved = np.zeros(num_pnodes, dtype=bool)
-    taken = np.zeros(num_gnodes, dtype=bool)
-    best = np.empty(num_gnodes, dtype=np.int64)
-    big = np.iinfo(np.int64).max
-    while len(pn):
-        first = np.ones(len(pn), dtype=bool)
-        first[1:] = pn[1:] != pn[:-1]
-        best[gn] = big
-        np.minimum.at(best, gn, rk)
-        win = first & (best[gn] == rk)
-        won[pn[win]] = edge[win]
-        resolved[pn[win]] = True
-        taken[gn[win]] = True
-        keep = ~(resolved[pn] | taken[gn])
-        pn, gn, rk, edge = pn[keep], gn[keep], rk[keep], edge[keep]
-    return won
-
-
-_RECALL_POINTS = np.linspace(0, 1, NUM_RECALL_SAMPLES)
-
-
-def _average_precision(matched, hit, fp_prof, cls, num_gt) -> np.ndarray:
-    """AP of every (profile, class, threshold) cell, all cells at once.
-
-    A cell's sequence is its class's predictions in priority order that are matched in the cell or
-    fall in its profile as false positives. Its AP is the official
-    `np.mean(np.interp(recall_points, recall, precision, right=0))`, reproduced bit for bit without a
-    loop over cells: the interpolation's bracketing index comes from integer true-positive counts
-    (recall is tp / npos, monotone in tp), and its arithmetic is numpy's own.
-
-    Args:
-        matched, hit: (T, S, P) bool over predictions in priority order (class blocks contiguous).
-        fp_prof: (P,) profile of each prediction's top-scored mode; cls: (P,) its class, sorted.
-        num_gt: (S, C) ground-truth count of each cell.
-
-    Returns:
-        (S, C, T) float64: AP, 0 for a cell with ground truth but no true positive, NaN without.
-    """
-    num_t, num_s, num_p = matched.shape
-    ap = np.full((num_s, NUM_CLASSES, num_t), np.nan)
-    ap[num_gt > 0] = 0.0
-    if num_p == 0:
-        return ap
-    cohort = fp_prof[None, :] == np.arange(num_s)[:, None]
-    include = (matched | cohort[None]) & (num_gt[:, cls] > 0)[None]
-    t_i, s_i, p_i = np.nonzero(include)
-    if len(t_i) == 0:
-        return ap
-    c_i = cls[p_i]
-    tp = hit[t_i, s_i, p_i]
-    # np.nonzero walks (t, s, p) in order and classes are blocks of p, so cells are contiguous runs.
-    cell = (s_i * NUM_CLASSES + c_i) * num_t + t_i
-    first = np.ones(len(cell), dtype=bool)
-    first[1:] = cell[1:] != cell[:-1]
-    start = np.flatnonzero(first)
-    run = np.cumsum(first) - 1
-    tp_total = np.cumsum(tp)
-    before = (tp_total - tp)[start]
-    tp_cum = tp_total - before[run]
-    count = np.arange(1, len(cell) + 1) - start[run]
-    end = np.append(start[1:], len(cell))
-    scored = tp_cum[end - 1] > 0  # runs without a true positive keep AP 0
-    npos = num_gt.reshape(-1)[cell[start] // num_t]
-    precision = tp_cum / count
-    recall = tp_cum / npos[run].astype(float)
-
-    runs = np.flatnonzero(scored)
-    if len(runs) == 0:
-        return ap
-    r = _RECALL_POINTS[None, :]
-    n = npos[runs][:, None]
-    # k: the largest true-positive count whose recall k / npos is <= r, as float division decides.
-    k = np.floor(r * n).astype(np.int64)
-    k += (k + 1) / n <= r
-    k -= k / n > r
-    # Entries of a run with recall <= r form a prefix (tp_cum is non-decreasing): find its length
-    # by a search on (run, tp_cum), with tp_cum spaced so runs never overlap.
-    span = num_p + 2
-    key = run * span + tp_cum
-    query = runs[:, None] * span + np.minimum(k, span - 1)
-    lo, hi = start[runs][:, None], end[runs][:, None]
-    j = np.searchsorted(key, query, side="right") - 1  # bracketing entry, lo - 1 when below the run
-    below = j < lo
-    j = np.maximum(j, lo)
-    last = hi - 1
-    nxt = np.minimum(j + 1, last)
-    x0, y0 = recall[j], precision[j]
-    with np.errstate(divide="ignore", invalid="ignore"):  # only where a later np.where discards it
-        slope = (precision[nxt] - y0) / (recall[nxt] - x0)
-        value = slope * (r - x0) + y0
-    value = np.where((j == last) | (x0 == r), y0, value)
-    value = np.where(r > recall[last], 0.0, value)  # right=0
-    value = np.where(below, precision[lo], value)  # left defaults to the first precision
-    sums = np.add.reduce(value, axis=1) / NUM_RECALL_SAMPLES
-    c_run = cell[start[runs]]
-    ap[c_run // (NUM_CLASSES * num_t), (c_run // num_t) % NUM_CLASSES, c_run % num_t] = sums
-    return ap
-
-
 def _check_modes(num_modes: np.ndarray, top_k: int, compat: str, where) -> None:
     """What the official code cannot take (it raises IndexError there), as a ValueError."""
     if compat != "av2":
@@ -437,71 +315,11 @@ def _pair_errors(p: _Agents, g: _Agents, ep, eg, top_k: int, compat: str):
     return e_ade, e_fde
 
 
-def _match(g: _Agents, num_p: int, rank, ep, eg, ed, e_fde):
-    """Greedy matching of all (threshold, profile) cohorts at once.
-
-    Returns:
-        matched, hit: (T, S, P) bool; won_base: (T, S, P) int64, the candidate pair of each match.
-    """
-    num_g = len(g.frame)
-    pnodes, gnodes, ranks, dists, gidxs, base = [], [], [], [], [], []
-    for t, d in enumerate(DISTANCE_THRESHOLDS_M):
-        m = np.flatnonzero(ed < d)
-        pnodes.append((t * NUM_PROFILES + g.profile[eg[m]]) * num_p + ep[m])
-        gnodes.append(t * num_g + eg[m])
-        ranks.append(rank[ep[m]])
-        dists.append(ed[m])
-        gidxs.append(eg[m])
-        base.append(m)
-    base = np.concatenate(base)
-    won = _greedy(
-        np.concatenate(pnodes),
-        np.concatenate(gnodes),
-        np.concatenate(ranks),
-        np.concatenate(dists),
-        np.concatenate(gidxs),
-        NUM_THRESHOLDS * NUM_PROFILES * num_p,
-        NUM_THRESHOLDS * num_g,
-    )
-    won = won.reshape(NUM_THRESHOLDS, NUM_PROFILES, num_p)
-    matched = won >= 0
-    won_base = np.where(matched, base[np.maximum(won, 0)] if len(base) else 0, 0)
-    hit = np.zeros_like(matched)
-    n_e = g.num_future[eg]
-    speed = MEAN_SPEED_BY_ID[g.cls[eg]]
-    for t, d in enumerate(DISTANCE_THRESHOLDS_M):
-        be = won_base[t]
-        th = d + FORECAST_SCALAR[n_e[be]] * speed[be] if len(eg) else np.zeros_like(be, dtype=float)
-        hit[t] = matched[t] & (e_fde[be] < th if len(eg) else False)
-    return matched, hit, won_base
-
-
-def _ade_fde(num_gt, matched_o, hit_o, base_o, cls_o, e_ade, e_fde):
-    """(S, C) ADE and FDE of each cell from its 2 m matches; 50 without a true positive."""
-    ade = np.full((NUM_PROFILES, NUM_CLASSES), np.nan)
-    fde = np.full((NUM_PROFILES, NUM_CLASSES), np.nan)
-    bounds = np.searchsorted(cls_o, np.arange(NUM_CLASSES + 1))
-    t = TP_THRESHOLD_INDEX
-    for s, c in zip(*np.nonzero(num_gt)):
-        a, b = bounds[c], bounds[c + 1]
-        mt = matched_o[t, s, a:b]
-        if not hit_o[t, s, a:b].any():
-            ade[s, c] = fde[s, c] = MAX_DISPLACEMENT_M
-            continue
-        be = base_o[t, s, a:b][mt]
-        # np.mean of a float64 vector is add.reduce / n, bit for bit.
-        ade[s, c] = min(float(np.add.reduce(e_ade[be]) / len(be)), MAX_DISPLACEMENT_M)
-        fde[s, c] = min(float(np.add.reduce(e_fde[be]) / len(be)), MAX_DISPLACEMENT_M)
-    return ade, fde
-
-
 def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m, compat, where):
     k_max = pred.trajectories.shape[1]
     num_modes = np.full(len(pred), k_max, dtype=np.int64) if pred.num_modes is None else pred.num_modes.astype(np.int64)
     _check_modes(num_modes, top_k, compat, where)
     g = _scored_ground_truth(gt, max_range_m)
-    num_gt = np.zeros((NUM_PROFILES, NUM_CLASSES), dtype=np.int64)
-    np.add.at(num_gt, (g.profile, g.cls), 1)
     p = _scored_predictions(pred, gt, num_modes, max_range_m, compat)
     num_p = len(p.frame)
 
@@ -509,8 +327,6 @@ def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m,
     pos = np.arange(num_p)
     tie = -pos if compat == "av2" else pos
     order = np.lexsort((tie, -p.det, p.cls))
-    rank = np.empty(num_p, dtype=np.int64)
-    rank[order] = pos
 
     # Candidate pairs (same frame and class, closer than the largest threshold).
     ep, eg, ed = _candidate_pairs(
@@ -523,13 +339,30 @@ def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m,
         DISTANCE_THRESHOLDS_M[-1],
     )
     e_ade, e_fde = _pair_errors(p, g, ep, eg, top_k, compat)
-    matched, hit, won_base = _match(g, num_p, rank, ep, eg, ed, e_fde)
-
-    # Sequences in priority order; each class is a contiguous block of the order.
-    matched_o, hit_o, base_o = matched[:, :, order], hit[:, :, order], won_base[:, :, order]
-    cls_o = p.cls[order]
-    ap = _average_precision(matched_o, hit_o, p.profile[order], cls_o, num_gt)
-    ade, fde = _ade_fde(num_gt, matched_o, hit_o, base_o, cls_o, e_ade, e_fde)
+    # The edges of each prediction contiguous, nearest first (ties: the earlier ground truth).
+    by_pred = np.lexsort((eg, ed, ep))
+    edge_start = np.searchsorted(ep[by_pred], np.arange(num_p + 1))
+    ap, ade, fde, num_gt = score_cells(
+        order,
+        p.cls,
+        p.profile,
+        edge_start,
+        eg[by_pred],
+        ed[by_pred],
+        e_ade[by_pred],
+        e_fde[by_pred],
+        g.profile,
+        g.cls,
+        g.num_future,
+        _THRESHOLDS,
+        TP_THRESHOLD_INDEX,
+        FORECAST_SCALAR,
+        MEAN_SPEED_BY_ID,
+        _RECALL_POINTS,
+        MAX_DISPLACEMENT_M,
+        NUM_PROFILES,
+        NUM_CLASSES,
+    )
 
     if compat == "av2":
         # The official round(np.mean(list of 4 APs), 3) per cell; np.mean over the last axis and

@@ -1,0 +1,278 @@
+"""The compiled half of the forecasting metric: greedy matching, AP, ADE and FDE of every cell, as
+plain loops (numba) over candidate pairs that `forecasting_core` found and measured.
+
+Exactness. Every float operation that reaches a figure is numpy's: the same IEEE operations in the
+same order. `pairwise_sum` is numpy's summation of a contiguous float64 vector (`np.add.reduce`,
+hence `np.mean`), and `interp` is `np.interp`'s algorithm (bracket by the largest xp <= x, exact
+hits and the last point take fp, the slope of a bracket as numpy computes it); tests hold both to
+numpy on random inputs, and the whole metric to the official av2 evaluator.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_PAIRWISE_BLOCK = 128  # numpy's PW_BLOCKSIZE
+
+
+@numba.njit(cache=True)
+def pairwise_sum(a, start, n):
+    """numpy's sum of the contiguous float64 a[start:start + n] (`np.add.reduce`, so `np.mean` is
+    this / n), bit for bit but for the sign of a zero sum: 8 accumulators per block of at most 128
+    values, a longer run the sum of its two halves (the first a multiple of 8 long)."""
+    if n <= _PAIRWISE_BLOCK:
+        return _block_sum(a, start, n)
+    # numpy's recursion, walked with explicit stacks (a cached numba function must not recurse):
+    # a task is a run to sum, or (length -1) the sum of the last two values.
+    task_start = np.empty(128, dtype=np.int64)
+    task_n = np.empty(128, dtype=np.int64)
+    values = np.empty(64)
+    tasks, count = 1, 0
+    task_start[0], task_n[0] = start, n
+    while tasks:
+        tasks -= 1
+        first, length = task_start[tasks], task_n[tasks]
+        if length < 0:
+            count -= 1
+            values[count - 1] = values[count - 1] + values[count]
+        elif length <= _PAIRWISE_BLOCK:
+            values[count] = _block_sum(a, first, length)
+            count += 1
+        else:
+            half = length // 2
+            half -= half % 8
+            task_n[tasks] = -1  # combine, after the right half, after the left half
+            task_start[tasks + 1], task_n[tasks + 1] = first + half, length - half
+            task_start[tasks + 2], task_n[tasks + 2] = first, half
+            tasks += 3
+    return values[0]
+
+
+@numba.njit(cache=True)
+def _block_sum(a, start, n):
+    """numpy's pairwise sum of a run of at most 128 values."""
+    if n < 8:
+        res = 0.0
+        for i in range(start, start + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[start], a[start + 1], a[start + 2], a[start + 3]
+    r4, r5, r6, r7 = a[start + 4], a[start + 5], a[start + 6], a[start + 7]
+    i = 8
+    while i < n - (n % 8):
+        b = start + i
+        r0 += a[b]
+        r1 += a[b + 1]
+        r2 += a[b + 2]
+        r3 += a[b + 3]
+        r4 += a[b + 4]
+        r5 += a[b + 5]
+        r6 += a[b + 6]
+        r7 += a[b + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[start + i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True, error_model="numpy")
+def interp(x, xp, fp, n, right, out):
+    """`np.interp(x, xp[:n], fp[:n], right=right)` into out (len(x),); xp non-decreasing, n >= 1."""
+    slopes = np.empty(max(n - 1, 0))
+    precomputed = n <= x.size  # numpy precomputes the slopes when there are no more than points
+    if precomputed:
+        for i in range(n - 1):
+            slopes[i] = (fp[i + 1] - fp[i]) / (xp[i + 1] - xp[i])
+    j = 0
+    for i in range(x.size):
+        v = x[i]
+        if n == 1:
+            out[i] = fp[0] if v == xp[0] else (fp[0] if v < xp[0] else right)
+            continue
+        if v < xp[0]:
+            out[i] = fp[0]
+            continue
+        if v > xp[n - 1]:
+            out[i] = right
+            continue
+        # The largest j with xp[j] <= v (x is sorted in our use, so start from the last bracket).
+        if j > 0 and xp[j] > v:
+            j = 0
+        while j + 1 < n and xp[j + 1] <= v:
+            j += 1
+        if j == n - 1 or xp[j] == v:
+            out[i] = fp[j]
+            continue
+        slope = slopes[j] if precomputed else (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+        value = slope * (v - xp[j]) + fp[j]
+        if np.isnan(value):
+            value = slope * (v - xp[j + 1]) + fp[j + 1]
+            if np.isnan(value) and fp[j] == fp[j + 1]:
+                value = fp[j]
+        out[i] = value
+
+
+@numba.njit(cache=True)
+def greedy_cohorts(order, edge_start, eg, ed, g_profile, num_g, thresholds, num_profiles):
+    """The official greedy matching of every (threshold, profile) cohort.
+
+    Predictions in priority `order` (P,) each take their nearest untaken ground truth of the
+    cohort's profile closer than the threshold; the edges (candidate pairs) of prediction p are
+    edge_start[p]..edge_start[p + 1], nearest first, ties by ground-truth index (eg), ed their
+    distances.
+
+    Returns:
+        (T, S, P) int64: the edge each prediction (in priority order) matched with, or -1.
+    """
+    num_p = order.size
+    won = np.full((thresholds.size, num_profiles, num_p), -1, dtype=np.int64)
+    taken = np.zeros(num_g, dtype=np.bool_)
+    for t in range(thresholds.size):
+        for s in range(num_profiles):
+            taken[:] = False
+            for q in range(num_p):
+                p = order[q]
+                for e in range(edge_start[p], edge_start[p + 1]):
+                    if ed[e] >= thresholds[t]:
+                        break
+                    g = eg[e]
+                    if g_profile[g] == s and not taken[g]:
+                        taken[g] = True
+                        won[t, s, q] = e
+                        break
+    return won
+
+
+@numba.njit(cache=True, error_model="numpy")
+def average_precision(matched, hit, fp_prof, cls, num_gt, recall_points):
+    """AP of every (profile, class, threshold) cell: the official
+    `np.mean(np.interp(recall_points, recall, precision, right=0))` of each cell's sequence (its
+    class's predictions in priority order that are matched in the cell or fall in its profile as
+    false positives).
+
+    Args:
+        matched, hit: (T, S, P) bool over predictions in priority order (class blocks contiguous).
+        fp_prof: (P,) int64 profile of each prediction's top-scored mode; cls: (P,) int64, sorted.
+        num_gt: (S, C) int64 ground-truth count of each cell; recall_points: (R,) float64.
+
+    Returns:
+        (S, C, T) float64: AP, 0 for a cell with ground truth but no true positive, NaN without.
+    """
+    num_t, num_s, num_p = matched.shape
+    num_c = num_gt.shape[1]
+    ap = np.full((num_s, num_c, num_t), np.nan)
+    for s in range(num_s):
+        for c in range(num_c):
+            if num_gt[s, c] > 0:
+                ap[s, c, :] = 0.0
+    precision = np.empty(num_p)
+    recall = np.empty(num_p)
+    values = np.empty(recall_points.size)
+    a = 0
+    while a < num_p:
+        c = cls[a]
+        b = a
+        while b < num_p and cls[b] == c:
+            b += 1
+        for s in range(num_s):
+            if num_gt[s, c] == 0:
+                continue
+            npos = float(num_gt[s, c])
+            for t in range(num_t):
+                n = 0
+                tp = 0
+                for q in range(a, b):
+                    if matched[t, s, q] or fp_prof[q] == s:
+                        tp += hit[t, s, q]
+                        n += 1
+                        precision[n - 1] = tp / n
+                        recall[n - 1] = tp / npos
+                if tp == 0:
+                    continue
+                interp(recall_points, recall, precision, n, 0.0, values)
+                ap[s, c, t] = pairwise_sum(values, 0, values.size) / values.size
+        a = b
+    return ap
+
+
+@numba.njit(cache=True, error_model="numpy")
+def score_cells(
+    order,
+    cls,
+    fp_prof,
+    edge_start,
+    eg,
+    ed,
+    e_ade,
+    e_fde,
+    g_profile,
+    g_cls,
+    g_num_future,
+    thresholds,
+    tp_threshold,
+    scalar,
+    speed,
+    recall_points,
+    max_displacement,
+    num_profiles,
+    num_classes,
+):
+    """Matching, AP, ADE and FDE of every cell from the candidate pairs.
+
+    Args:
+        order: (P,) int64 predictions in priority order (class blocks, then decreasing score);
+            cls (P,) int64 and fp_prof (P,) int64 (the profile of the top-scored mode) by prediction.
+        edge_start: (P + 1,) int64; the edges of prediction p are edge_start[p]..edge_start[p + 1],
+            nearest first, ties by ground-truth index. eg: (E,) int64 their ground truth; ed, e_ade,
+            e_fde: (E,) float64 distance, ADE and FDE (with the chosen mode).
+        g_profile, g_cls, g_num_future: (G,) int64 of the scored ground truth.
+        thresholds: (T,) float64 distances; tp_threshold: the index whose matches give ADE and FDE;
+        scalar: (7,) FORECAST_SCALAR; speed: (C,) mean speed by class.
+
+    Returns:
+        ap (S, C, T), ade (S, C), fde (S, C) float64, and num_gt (S, C) int64.
+    """
+    num_g = g_profile.size
+    num_gt = np.zeros((num_profiles, num_classes), dtype=np.int64)
+    for g in range(num_g):
+        num_gt[g_profile[g], g_cls[g]] += 1
+    won = greedy_cohorts(order, edge_start, eg, ed, g_profile, num_g, thresholds, num_profiles)
+    num_t, num_s, num_p = won.shape
+    matched = won >= 0
+    hit = np.zeros(won.shape, dtype=np.bool_)
+    for t in range(num_t):
+        for s in range(num_s):
+            for q in range(num_p):
+                e = won[t, s, q]
+                if e >= 0:
+                    g = eg[e]
+                    hit[t, s, q] = e_fde[e] < thresholds[t] + scalar[g_num_future[g]] * speed[g_cls[g]]
+    cls_o = cls[order]
+    ap = average_precision(matched, hit, fp_prof[order], cls_o, num_gt, recall_points)
+
+    ade = np.full((num_s, num_classes), np.nan)
+    fde = np.full((num_s, num_classes), np.nan)
+    t = tp_threshold
+    errors_a = np.empty(num_p)
+    errors_f = np.empty(num_p)
+    for s in range(num_s):
+        for c in range(num_classes):
+            if num_gt[s, c] == 0:
+                continue
+            n = 0
+            any_hit = False
+            for q in range(num_p):
+                if cls_o[q] == c and matched[t, s, q]:
+                    errors_a[n] = e_ade[won[t, s, q]]
+                    errors_f[n] = e_fde[won[t, s, q]]
+                    any_hit |= hit[t, s, q]
+                    n += 1
+            if not any_hit:
+                ade[s, c] = fde[s, c] = max_displacement
+                continue
+            ade[s, c] = min(pairwise_sum(errors_a, 0, n) / n, max_displacement)
+            fde[s, c] = min(pairwise_sum(errors_f, 0, n) / n, max_displacement)
+    return ap, ade, fde, num_gt
