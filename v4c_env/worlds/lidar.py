@@ -81,19 +81,11 @@ def lidar_points(
     apparent = np.abs(size[:, 0] * np.sin(view)) + np.abs(size[:, 1] * np.cos(view))
     half_angle = np.arctan2(apparent / 2, r)
     height = np.ascontiguousarray(size[:, 2], dtype=np.float64)
-    ray_bearing = bearing[:, None] + RAY_FRACTIONS[None, :] * half_angle[:, None]  # (M, 5)
-    ray_dir = np.stack([np.cos(ray_bearing), np.sin(ray_bearing)], axis=-1)  # (M, 5, 2)
-    obj_dir = np.stack([np.cos(bearing), np.sin(bearing)], axis=-1)  # (M, 2)
     runs = np.searchsorted(sweep, np.arange(ego_xy.shape[0] + 1))
     seen = _ray_visibility(
         runs,
-        ray_bearing,
-        ray_dir,
-        ray_dir.astype(np.float32),
-        obj_dir.astype(np.float32),
-        np.cos(half_angle).astype(np.float32),
-        half_angle,
         bearing,
+        half_angle,
         r,
         height,
         np.asarray(ego_xy, dtype=np.float64),
@@ -116,8 +108,9 @@ BIN_MARGIN_RAD = 0.01
 
 
 @numba.njit(cache=True)
-def _bearing_bins(bearing, half_angle):
-    """Objects by bearing bin: (NUM_BEARING_BINS + 1,) int64 offsets into (total,) int64 objects."""
+def _bearing_bins(bearing, half_angle, r):
+    """Objects by bearing bin, nearest first in each bin: (NUM_BEARING_BINS + 1,) int64 offsets into
+    (total,) int64 objects."""
     width = 2 * np.pi / NUM_BEARING_BINS
     n = bearing.size
     first = np.empty(n, dtype=np.int64)
@@ -131,7 +124,7 @@ def _bearing_bins(bearing, half_angle):
     offsets = np.cumsum(count)
     members = np.empty(offsets[-1], dtype=np.int64)
     fill = offsets[:-1].copy()
-    for j in range(n):
+    for j in np.argsort(r):
         for b in range(first[j], last[j] + 1):
             members[fill[b % NUM_BEARING_BINS]] = j
             fill[b % NUM_BEARING_BINS] += 1
@@ -139,23 +132,10 @@ def _bearing_bins(bearing, half_angle):
 
 
 @numba.njit(cache=True)
-def _ray_visibility(
-    runs,
-    ray_bearing,
-    ray_dir,
-    ray_dir32,
-    obj_dir32,
-    cos_half32,
-    half_angle,
-    bearing,
-    r,
-    height,
-    ego_xy,
-    buildings,
-    sensor_height,
-):
+def _ray_visibility(runs, bearing, half_angle, r, height, ego_xy, buildings, sensor_height):
     """(M, 5) visible fraction of each object's height along each of its rays; the objects of
-    sweep t are rows runs[t] : runs[t + 1], seen from ego_xy[t] (T, 2).
+    sweep t are rows runs[t] : runs[t + 1] of bearing, half_angle, r, height (M,), seen from
+    ego_xy[t] (T, 2). Ray k of an object has bearing `bearing + RAY_FRACTIONS[k] * half_angle`.
 
     Ray k of target i meets object j when its direction is within j's half angle of j's bearing
     (cos of the difference > cos of the half angle, as half angles < pi/2); a nearer j's shadow at
@@ -165,31 +145,45 @@ def _ray_visibility(
     float32 dot product rounds as one fused multiply-add, as numpy's float32 matmul does on this
     project's machines: the scenes stay bit-identical to those of the earlier numpy version.
     """
-    num_rays = ray_dir32.shape[1]
-    seen = np.empty((ray_dir32.shape[0], num_rays))
+    fractions = RAY_FRACTIONS
+    num_rays = fractions.size
+    seen = np.empty((r.size, num_rays))
     width = 2 * np.pi / NUM_BEARING_BINS
+    # Per object: its direction and the cos of its half angle, float32 as the ray test wants them.
+    obj_x32 = np.empty(r.size, np.float32)
+    obj_y32 = np.empty(r.size, np.float32)
+    cos_half32 = np.empty(r.size, np.float32)
+    for j in range(r.size):
+        obj_x32[j], obj_y32[j] = math.cos(bearing[j]), math.sin(bearing[j])
+        cos_half32[j] = math.cos(half_angle[j])
     for t in range(runs.size - 1):
         a, z = runs[t], runs[t + 1]
-        offsets, members = _bearing_bins(bearing[a:z], half_angle[a:z])
+        offsets, members = _bearing_bins(bearing[a:z], half_angle[a:z], r[a:z])
         for i in range(a, z):
             for k in range(num_rays):
-                ray_x, ray_y = np.float64(ray_dir32[i, k, 0]), np.float64(ray_dir32[i, k, 1])
-                b = math.floor((ray_bearing[i, k] + np.pi) / width) % NUM_BEARING_BINS
+                ray_bearing = bearing[i] + fractions[k] * half_angle[i]
+                dir_x, dir_y = math.cos(ray_bearing), math.sin(ray_bearing)
+                ray_x, ray_y = np.float64(np.float32(dir_x)), np.float64(np.float32(dir_y))
+                b = math.floor((ray_bearing + np.pi) / width) % NUM_BEARING_BINS
                 top = np.float32(0.0)
+                # Nearest occluders first: the loop ends at the first one not nearer than the target,
+                # or once the shadow covers the target's whole height (the order does not change a max).
                 for m in range(offsets[b], offsets[b + 1]):
                     j = a + members[m]
                     if not r[j] < r[i] - NEARER_MARGIN_M:
-                        continue
-                    first = np.float32(ray_x * np.float64(obj_dir32[j, 0]))
-                    dot = np.float32(ray_y * np.float64(obj_dir32[j, 1]) + np.float64(first))
+                        break
+                    first = np.float32(ray_x * np.float64(obj_x32[j]))
+                    dot = np.float32(ray_y * np.float64(obj_y32[j]) + np.float64(first))
                     if dot > cos_half32[j]:
                         shadow = sensor_height + (height[j] - sensor_height) * (r[i] / r[j])
                         top = max(top, np.float32(max(shadow, 0.0)))
+                        if np.float64(top) >= height[i]:
+                            break
                 fraction = min(max((height[i] - np.float64(top)) / height[i], 0.0), 1.0)
-                if buildings.shape[0]:
+                if fraction > 0.0 and buildings.shape[0]:
                     length = r[i] - 1.0
-                    dx = (ego_xy[t, 0] + ray_dir[i, k, 0] * length) - ego_xy[t, 0]
-                    dy = (ego_xy[t, 1] + ray_dir[i, k, 1] * length) - ego_xy[t, 1]
+                    dx = (ego_xy[t, 0] + dir_x * length) - ego_xy[t, 0]
+                    dy = (ego_xy[t, 1] + dir_y * length) - ego_xy[t, 1]
                     if _segment_hits_boxes(ego_xy[t, 0], ego_xy[t, 1], dx, dy, buildings):
                         fraction = 0.0
                 seen[i, k] = fraction

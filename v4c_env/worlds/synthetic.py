@@ -212,9 +212,8 @@ class _Agents:
         follow=None,
         jitter=0.0,
     ) -> int:
-        mean = np.array(CLASS_SIZES[cls]) if cls != "EGO" else np.array([4.9, 1.9, 1.7])
         self.cls.append(cls)
-        self.size.append(mean * np.exp(rng.normal(0, SIZE_SPREAD, 3)))
+        self.size.append(_MEAN_SIZE[cls] * np.exp(rng.normal(0, SIZE_SPREAD, 3)))
         self.pose.append(np.zeros(3) if pose is None else np.asarray(pose, float))
         self.path.append(path)
         self.stops.append(sorted(stops))
@@ -228,14 +227,50 @@ class _Agents:
         return len(self.cls) - 1
 
 
-def _choice(rng, mix: dict[str, float]) -> str:
-    names = list(mix)
-    p = np.array([mix[n] for n in names])
-    return names[rng.choice(len(names), p=p / p.sum())]
+_MEAN_SIZE = {cls: np.array(mean) for cls, mean in CLASS_SIZES.items()} | {"EGO": np.array([4.9, 1.9, 1.7])}
 
 
-def _vehicle_path(city: City, rng, lane: int, start: int, length: float, lane_change_p: float):
+def _mix(mix: dict[str, float]) -> tuple[list[str], np.ndarray]:
+    """Class names and their probabilities, as `_choice` draws from them."""
+    p = np.array(list(mix.values()))
+    return list(mix), p / p.sum()
+
+
+_PARKED, _MOVING = _mix(PARKED_MIX), _mix(MOVING_MIX)
+
+
+def _choice(rng, mix: tuple[list[str], np.ndarray]) -> str:
+    names, p = mix
+    return names[rng.choice(len(names), p=p)]
+
+
+class _Routes:
+    """Drawing routes on one city's lane graph; what depends on the city alone is computed once."""
+
+    def __init__(self, city: City):
+        self.city = city
+        self.road_lanes = [i for i, lane in enumerate(city.lanes) if not lane.is_intersection]
+        weights = np.array([len(city.lanes[i].points) for i in self.road_lanes], float)
+        self.road_lane_p = weights / weights.sum()
+        self._turn_p: dict[int, np.ndarray] = {}
+
+    def lane_point(self, rng) -> tuple[int, int]:
+        """A point on a road lane, uniform along the lanes' length: (lane, point index)."""
+        lane = self.road_lanes[rng.choice(len(self.road_lanes), p=self.road_lane_p)]
+        return lane, int(rng.integers(0, len(self.city.lanes[lane].points)))
+
+    def turn_p(self, lane: int) -> np.ndarray:
+        """The probabilities of the connectors out of road lane `lane`: straight on 3x a turn."""
+        if lane not in self._turn_p:
+            current = self.city.lanes[lane]
+            weights = np.array([_turn_weight(current, self.city.lanes[o]) for o in current.successors])
+            self._turn_p[lane] = weights / weights.sum()
+        return self._turn_p[lane]
+
+
+def _vehicle_path(routes: _Routes, rng, lane: int, start: int, length: float, lane_change_p: float):
     """A route along the lane graph from point `start` of `lane`: (P, 2) points and stop lines."""
+    city = routes.city
     pieces, stops, total = [], [], 0.0
     points = city.lanes[lane].points[start:]
     while True:
@@ -263,26 +298,18 @@ def _vehicle_path(city: City, rng, lane: int, start: int, length: float, lane_ch
         if current.is_intersection:
             lane = options[0]
         else:
-            weights = np.array([_turn_weight(city, current, city.lanes[o]) for o in options])
-            lane = options[rng.choice(len(options), p=weights / weights.sum())]
+            lane = options[rng.choice(len(options), p=routes.turn_p(lane))]
         points = city.lanes[lane].points
     path = resample_by_spacing(np.concatenate(pieces), PATH_STEP_M)
     return path, stops
 
 
-def _turn_weight(city: City, lane_in, connector) -> float:
+def _turn_weight(lane_in, connector) -> float:
     d_in = lane_in.points[-1] - lane_in.points[-2]
     d_out = connector.points[-1] - connector.points[-2]
     cross = d_in[0] * d_out[1] - d_in[1] * d_out[0]
     straight = abs(cross) < 0.5 * np.linalg.norm(d_in) * np.linalg.norm(d_out)
     return 3.0 if straight else 1.0
-
-
-def _lane_point(city: City, rng, road_lanes_only: bool = True):
-    lanes = [i for i, lane in enumerate(city.lanes) if not (road_lanes_only and lane.is_intersection)]
-    weights = np.array([len(city.lanes[i].points) for i in lanes], float)
-    lane = lanes[rng.choice(len(lanes), p=weights / weights.sum())]
-    return lane, int(rng.integers(0, len(city.lanes[lane].points)))
 
 
 def _lateral(path: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -302,23 +329,25 @@ def _populate(city: City, config: SyntheticWorldConfig, rng) -> _Agents:
     agents = _Agents()
     horizon_m = lambda v: v * config.num_sweeps * SWEEP_DT_S + 40.0  # noqa: E731
 
+    routes = _Routes(city)
+
     # The ego: a route from a lane near the middle of the city.
     centre = city.nodes.mean(axis=0)
-    road_lanes = [i for i, lane in enumerate(city.lanes) if not lane.is_intersection]
+    road_lanes = routes.road_lanes
     dists = [np.linalg.norm(city.lanes[i].points.mean(axis=0) - centre) for i in road_lanes]
     near = [road_lanes[i] for i in np.argsort(dists)[:8]]
     ego_lane = near[rng.integers(len(near))]
     ego_v0 = rng.uniform(*config.ego_speed_m_per_s)
     start = int(rng.integers(0, max(1, len(city.lanes[ego_lane].points) // 2)))
-    path, stops = _vehicle_path(city, rng, ego_lane, start, horizon_m(ego_v0), 0.0)
+    path, stops = _vehicle_path(routes, rng, ego_lane, start, horizon_m(ego_v0), 0.0)
     agents.add("EGO", rng, path=path, stops=stops, v=ego_v0 * rng.uniform(0.0, 1.0), v0=ego_v0, yields=True)
 
     lane_km = sum(len(lane.points) for lane in city.lanes if not lane.is_intersection) / 1000.0
     for _ in range(rng.poisson(config.moving_vehicles_per_lane_km * lane_km)):
-        cls = _choice(rng, MOVING_MIX)
-        lane, start = _lane_point(city, rng)
+        cls = _choice(rng, _MOVING)
+        lane, start = routes.lane_point(rng)
         v0 = DESIRED_SPEED[cls] * rng.uniform(0.8, 1.15)
-        path, stops = _vehicle_path(city, rng, lane, start, horizon_m(v0) + 30, config.lane_change_probability)
+        path, stops = _vehicle_path(routes, rng, lane, start, horizon_m(v0) + 30, config.lane_change_probability)
         holds = []
         if cls in ("BUS", "ARTICULATED_BUS", "SCHOOL_BUS") and rng.random() < 0.3:
             holds.append((rng.uniform(10, 60), HOLD_TIMED, rng.uniform(3, 10), 0.0))  # a bus stop
@@ -341,13 +370,13 @@ def _populate(city: City, config: SyntheticWorldConfig, rng) -> _Agents:
     spots = city.parking_spots
     occupied = rng.random(len(spots)) < config.parking_occupancy
     for x, y, yaw in spots[occupied]:
-        cls = _choice(rng, PARKED_MIX)
+        cls = _choice(rng, _PARKED)
         if rng.random() < config.pull_out_share and cls == "REGULAR_VEHICLE":
             # Leaves its spot after a wait: a lateral blend from the curb into the lane.
             lane, start = _nearest_road_lane(city, np.array([x, y]), yaw)
             if lane >= 0:
                 v0 = DESIRED_SPEED[cls] * rng.uniform(0.8, 1.1)
-                path, stops = _vehicle_path(city, rng, lane, start, horizon_m(v0), 0.0)
+                path, stops = _vehicle_path(routes, rng, lane, start, horizon_m(v0), 0.0)
                 s = np.arange(len(path)) * PATH_STEP_M
                 path = _lateral(path, 2.9 * (1 - _smoothstep((s - 2) / 16)))
                 hold = (0.0, HOLD_TIMED, rng.uniform(0, config.num_sweeps * SWEEP_DT_S), 0.0)
@@ -358,9 +387,9 @@ def _populate(city: City, config: SyntheticWorldConfig, rng) -> _Agents:
 
     for _ in range(rng.poisson(config.cyclists_per_lane_km * lane_km)):
         cls = "BICYCLIST" if rng.random() < 0.85 else "WHEELED_RIDER"
-        lane, start = _lane_point(city, rng)
+        lane, start = routes.lane_point(rng)
         v0 = DESIRED_SPEED[cls] * rng.uniform(0.7, 1.3)
-        path, stops = _vehicle_path(city, rng, lane, start, horizon_m(v0), 0.0)
+        path, stops = _vehicle_path(routes, rng, lane, start, horizon_m(v0), 0.0)
         path = _lateral(path, np.full(len(path), 1.1))
         agents.add(cls, rng, path=path, stops=stops, v=v0 * rng.uniform(0.5, 1), v0=v0, yields=True)
 

@@ -27,26 +27,54 @@ def curve_speed_limits(flat: np.ndarray, start: np.ndarray, count: np.ndarray, s
     Returns:
         (P,) float64 m/s; 30 on paths of fewer than 5 points.
     """
-    limit = np.full(len(flat), 30.0)
-    for a, c in zip(start.tolist(), count.tolist()):
-        if c < 5:
-            continue
-        p = flat[a : a + c]
-        d1 = np.gradient(p, step_m, axis=0)
-        d2 = np.gradient(d1, step_m, axis=0)
-        kappa = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(np.linalg.norm(d1, axis=1) ** 3, 1e-6)
-        local = np.sqrt(LATERAL_ACCELERATION / np.maximum(kappa, 1e-4))
-        limit[a : a + c] = _anticipate(local, 2 * CURVE_DECELERATION * step_m)
-    return limit
+    d1, d2, speed = _path_derivatives(np.ascontiguousarray(flat, dtype=np.float64), start, count, step_m)
+    # numpy's pow, not the kernel's: the two round differently, and the limits decide the traffic.
+    return _curve_limits(d1, d2, speed**3, start, count, 2 * CURVE_DECELERATION * step_m)
 
 
 @numba.njit(cache=True)
-def _anticipate(local, two_b_ds):
-    """v(s)^2 <= v(s')^2 + 2 b (s' - s) for every s' ahead: one backward pass."""
-    out = local.copy()
-    for i in range(out.size - 2, -1, -1):
-        out[i] = min(out[i], math.sqrt(out[i + 1] ** 2 + two_b_ds))
-    return out
+def _gradient(f, a, c, step, out):
+    """np.gradient(f[a : a + c], step, axis=0) of (P, 2) points into out[a : a + c]."""
+    for k in range(2):
+        out[a, k] = (f[a + 1, k] - f[a, k]) / step
+        for i in range(a + 1, a + c - 1):
+            out[i, k] = (f[i + 1, k] - f[i - 1, k]) / (2.0 * step)
+        out[a + c - 1, k] = (f[a + c - 1, k] - f[a + c - 2, k]) / step
+
+
+@numba.njit(cache=True)
+def _path_derivatives(flat, start, count, step):
+    """First and second derivatives (P, 2) along each path of 5 points or more, as np.gradient
+    gives them, and the speed |d1| (P,) (0 on shorter paths)."""
+    d1 = np.zeros(flat.shape)
+    d2 = np.zeros(flat.shape)
+    speed = np.zeros(flat.shape[0])
+    for p in range(start.size):
+        a, c = start[p], count[p]
+        if c < 5:
+            continue
+        _gradient(flat, a, c, step, d1)
+        _gradient(d1, a, c, step, d2)
+        for i in range(a, a + c):
+            speed[i] = math.sqrt(d1[i, 0] * d1[i, 0] + d1[i, 1] * d1[i, 1])
+    return d1, d2, speed
+
+
+@numba.njit(cache=True)
+def _curve_limits(d1, d2, speed3, start, count, two_b_ds):
+    """The limits from curvature |d1 x d2| / |d1|^3 (speed3 (P,) = |d1|^3), then anticipated:
+    v(s)^2 <= v(s')^2 + 2 b (s' - s) for every s' ahead, in one backward pass per path."""
+    limit = np.full(d1.shape[0], 30.0)
+    for p in range(start.size):
+        a, c = start[p], count[p]
+        if c < 5:
+            continue
+        for i in range(a, a + c):
+            kappa = abs(d1[i, 0] * d2[i, 1] - d1[i, 1] * d2[i, 0]) / max(speed3[i], 1e-6)
+            limit[i] = math.sqrt(LATERAL_ACCELERATION / max(kappa, 1e-4))
+        for i in range(a + c - 2, a - 1, -1):
+            limit[i] = min(limit[i], math.sqrt(limit[i + 1] ** 2 + two_b_ds))
+    return limit
 
 
 # Leaders are looked for among the objects in the cells of a square grid that the row's look-ahead
