@@ -285,6 +285,16 @@ def test_classes_are_tracked_separately_and_ids_are_global():
         assert out.class_ids.tolist() == [CAR, PED]
 
 
+def test_nearly_aligned_pairs_take_the_vertex_kernel_and_match_the_reference():
+    # relative yaws of 1e-7 rad: the compiled step defers these IoUs to boxes.paired_iou_3d
+    stream = [
+        dets(t, [car(0.3 * t, 0.0, 1e-7 * (t % 2)), car(20.0, 3.0, math.pi / 2 + 3e-7 * (t % 3))], CAR)
+        for t in range(6)
+    ]
+    tracker = assert_same_tracks(stream, check_every=1)
+    assert tracker.step(dets(6, [car(1.8, 0.0, 2e-7)], CAR)).track_ids.tolist() == [0]
+
+
 def test_orientation_flip_and_seam_keep_the_track():
     tracker = Tracker()
     yaws = [math.pi - 0.02, -math.pi + 0.01, math.pi - 0.01, 0.01 + 0.0, math.pi - 0.015]

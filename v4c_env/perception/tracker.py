@@ -23,11 +23,11 @@ Two backends give the same tracks:
 
 - `"filterpy"`, the reference (`tracker_reference.py`): one `filterpy.kalman.KalmanFilter` per
   track and per-class lists, as the seed code does.
-- `"batched"` (the default, used by the environment; `tracker_batched.py`): all tracks in arrays,
-  predict and update as compiled loops on the structurally non-zero entries of the covariances
-  (`tracker_kernels.py`), one IoU call over the same-class pairs whose footprints can meet, one
-  greedy pass. Outputs equal the reference's to ~1e-13 (the tests hold them to 1e-9 on streams of
-  hundreds of sweeps).
+- `"batched"` (the default, used by the environment; `tracker_batched.py`): all tracks in two
+  tables and one compiled call per sweep (`tracker_kernels.py`) that predicts, associates on the
+  same-class pairs whose footprints can meet, updates on the structurally non-zero entries of the
+  covariances, fills gaps, ends and starts tracks, as plain loops. Outputs equal the reference's to
+  ~1e-13 (the tests hold them to 1e-9 on streams of hundreds of sweeps).
 
 The data types (config, outputs, the Kalman model) live in `tracks.py` and are re-exported here.
 
@@ -43,8 +43,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from v4c_env.assignment import greedy_by_score
 from v4c_env.perception.detections import Detections
-from v4c_env.perception.tracker_batched import BatchedBackend, greedy_match
+from v4c_env.perception.tracker_batched import BatchedBackend
 from v4c_env.perception.tracker_reference import FilterpyBackend
 from v4c_env.perception.tracks import (
     GapFills,
@@ -161,6 +162,9 @@ class Tracker:
 
         Returns:
             TrackHistory with (n, horizon) arrays.
+
+        Raises:
+            ValueError for a horizon out of range or track ids that are not live.
         """
         horizon = self.config.history if horizon is None else int(horizon)
         if not 1 <= horizon <= self.config.history:
@@ -168,10 +172,7 @@ class Tracker:
         if track_ids is None:
             track_ids = self._last_output.track_ids  # output by the last step, hence live
         else:
-            track_ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
-            unknown = ~np.isin(track_ids, self._impl.live_ids())
-            if unknown.any():
-                raise ValueError(f"history: track_ids {track_ids[unknown][:5].tolist()} are not live tracks")
+            track_ids = np.ascontiguousarray(np.asarray(track_ids, dtype=np.int64).reshape(-1))
         ring = self._timestamps.shape[0]
         sweeps = self._sweep - horizon + 1 + np.arange(horizon)
         timestamps = np.where(sweeps >= 0, self._timestamps[sweeps % ring], 0)
@@ -180,6 +181,30 @@ class Tracker:
     def state(self) -> TrackerState:
         """The filters of every live track (coasting ones included), sorted by id."""
         return self._impl.state()
+
+
+def greedy_match(
+    iou: np.ndarray, det_index: np.ndarray, trk_index: np.ndarray, threshold: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """AB3DMOT's greedy assignment over candidate pairs, as the tracker takes it: by decreasing IoU,
+    a pair is taken when both are free; pairs below `threshold` are dropped (taking them greedily
+    first and dropping them afterwards, as AB3DMOT does, gives the same matches: every pair above
+    comes first).
+
+    Args:
+        iou: (P,) float64 IoU of each candidate pair.
+        det_index, trk_index: (P,) int64 in row-major order (by detection, then track): ties in
+            IoU go to the lower detection index, then the lower track index (AB3DMOT's stable
+            order over its (detections, tracks) matrix).
+        threshold: the minimum IoU of a match.
+
+    Returns:
+        (matched_det, matched_trk): (k,) int64 each, in greedy order.
+    """
+    det_index = np.ascontiguousarray(det_index, dtype=np.int64)
+    trk_index = np.ascontiguousarray(trk_index, dtype=np.int64)
+    taken = greedy_by_score(np.ascontiguousarray(iou, dtype=np.float64), det_index, trk_index, float(threshold))
+    return det_index[taken], trk_index[taken]
 
 
 @dataclass(frozen=True)

@@ -198,6 +198,9 @@ class FilterpyBackend:
 
     def history(self, track_ids, horizon, sweep, timestamps):
         by_id = {t.track_id: t for t in self._all()}
+        missing = [tid for tid in track_ids.tolist() if tid not in by_id]
+        if missing:
+            raise ValueError(f"history: track_ids {missing[:5]} are not live tracks")
         n = len(track_ids)
         boxes = np.zeros((n, horizon, 7))
         valid = np.zeros((n, horizon), dtype=bool)
@@ -212,9 +215,6 @@ class FilterpyBackend:
                     boxes[i, j], interp[i, j] = entry
                     valid[i, j] = True
         return TrackHistory(track_ids.copy(), class_ids, boxes, valid, interp, timestamps)
-
-    def live_ids(self) -> np.ndarray:
-        return np.array([t.track_id for t in self._all()], dtype=np.int64)
 
     def state(self) -> TrackerState:
         tracks = self._all()

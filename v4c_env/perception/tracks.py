@@ -10,9 +10,11 @@ kernels) and by `tracker.py`, which composes them.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from v4c_env.config import check_fields, checked, integer, number
@@ -269,8 +271,9 @@ def check_detections(detections: Detections, sweep: int, last_timestamp: int | N
         raise ValueError(
             f"{where}: class_ids has shape {class_ids.shape} and dtype {class_ids.dtype}, expected ({m},) integers"
         )
-    if m == 0:
+    if m == 0 or _values_valid(boxes, class_ids, scores, NUM_CLASSES):
         return boxes, class_ids.astype(np.int16), scores, timestamp
+    # Something is wrong: find it and name it.
     if not np.isfinite(boxes).all():
         rows = np.nonzero(~np.isfinite(boxes).all(axis=1))[0]
         raise ValueError(f"{where}: boxes contains NaN or infinity (rows {rows[:5].tolist()})")
@@ -279,6 +282,19 @@ def check_detections(detections: Detections, sweep: int, last_timestamp: int | N
         raise ValueError(f"{where}: boxes has a non-positive length, width or height (rows {rows[:5].tolist()})")
     if class_ids.min() < 0 or class_ids.max() >= NUM_CLASSES:
         raise ValueError(f"{where}: class_ids has an unknown class id (valid: 0..{NUM_CLASSES - 1})")
-    if not (scores.min() >= 0.0 and scores.max() <= 1.0):  # NaN fails both comparisons
-        raise ValueError(f"{where}: scores must be finite and in [0, 1]")
-    return boxes, class_ids.astype(np.int16), scores, timestamp
+    raise ValueError(f"{where}: scores must be finite and in [0, 1]")
+
+
+@numba.njit(cache=True)
+def _values_valid(boxes, class_ids, scores, num_classes):
+    """Whether boxes (m, 7) are finite with positive sizes, class ids in 0..num_classes-1 and
+    scores in [0, 1] (not NaN): one pass instead of a dozen whole-array checks a sweep."""
+    for i in range(boxes.shape[0]):
+        for j in range(7):
+            if not math.isfinite(boxes[i, j]):
+                return False
+        if not (boxes[i, 3] > 0.0 and boxes[i, 4] > 0.0 and boxes[i, 5] > 0.0):
+            return False
+        if not (0 <= class_ids[i] < num_classes and 0.0 <= scores[i] <= 1.0):  # NaN fails both
+            return False
+    return True
