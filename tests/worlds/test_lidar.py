@@ -4,7 +4,7 @@ whole-array numpy calls, float32 where the kernel is float32), and behaves like 
 import numpy as np
 import pytest
 
-from v4c_env.worlds.lidar import LIDAR_HEIGHT_M, LIDAR_RANGE_EXPONENT, RAY_FRACTIONS, lidar_visibility
+from v4c_env.worlds.lidar import LIDAR_HEIGHT_M, LIDAR_RANGE_EXPONENT, RAY_FRACTIONS, lidar_points, lidar_visibility
 
 
 def _numpy_visibility(ego_xy, xy, yaw, size, buildings, points_constant, max_range_m, sensor_height_m=LIDAR_HEIGHT_M):
@@ -66,6 +66,27 @@ def test_kernel_on_a_real_sweep_is_bit_identical():
     ego, xy, yaw, size, _ = _random_sweep(7, 250, 0)
     args = (ego * 0 + city.buildings[:, :2].mean(axis=0), xy, yaw, size, city.buildings)
     assert np.array_equal(lidar_visibility(*args, 7500.0, 200.0), _numpy_visibility(*args, 7500.0, 200.0))
+
+
+def test_every_sweep_at_once_equals_numpy_sweep_by_sweep():
+    """lidar_points over a log: each sweep sees only its active objects (the others neither return
+    points nor occlude); sweeps with no active object are all zeros."""
+    rng = np.random.default_rng(11)
+    T, n = 6, 120
+    ego, xy0, yaw0, size, buildings = _random_sweep(12, n, 8)
+    ego_xy = ego + np.cumsum(rng.normal(0, 3, (T, 2)), axis=0)
+    xy = xy0 + np.cumsum(rng.normal(0, 0.5, (T, n, 2)), axis=0)
+    yaw = yaw0 + rng.normal(0, 0.1, (T, n))
+    active = rng.random((T, n)) < 0.7
+    active[2] = False
+    ours = lidar_points(ego_xy, xy, yaw, size, active, buildings, 7500.0, 200.0)
+    for t in range(T):
+        on = active[t]
+        expected = np.zeros(n)
+        if on.any():
+            expected[on] = _numpy_visibility(ego_xy[t], xy[t, on], yaw[t, on], size[on], buildings, 7500.0, 200.0)
+        assert np.array_equal(ours[t], expected), t
+    assert (ours[~active] == 0).all() and (ours > 0).sum() > 100
 
 
 def test_occluder_hides_the_lower_part_and_a_building_all():

@@ -47,6 +47,25 @@ def test_nearest_leaders_equal_numpy(seed, n):
         assert np.isfinite(gap).any() and np.isinf(gap).any()
 
 
+def test_nearest_leaders_ties_and_cell_borders_as_a_scan_over_every_object():
+    # Objects on the grid's cell borders (multiples of 16 m from the lowest x and y) and at the
+    # look-ahead's edge; rows 1 and 2 tie as leaders of row 0 from two cells (the lower y first):
+    # the lower index wins, as in a scan over every object.
+    xy = np.array([[0, 0], [16, 0.6], [16, 0.4], [32, 1], [59.95, 0], [16, 3], [-16, 0], [-16, -15.5]])
+    n = len(xy)
+    yaw = np.zeros(n)
+    yaw[3] = np.pi  # oncoming
+    v = np.arange(n, dtype=float) + 1.0
+    size = np.tile([4.0, 2.0, 1.5], (n, 1))
+    rows = np.arange(n)
+    gap, speed = nearest_leaders(rows, xy, yaw, v, size)
+    ref_gap, ref_speed = _numpy_leaders(rows, xy, yaw, v, size)
+    assert np.array_equal(gap, ref_gap) and np.array_equal(speed, ref_speed)
+    assert gap[0] == 12.0 and speed[0] == v[1]  # row 1, not the equal row 2
+    assert gap[6] == 12.0 and speed[6] == v[0]
+    assert np.isinf(gap[4]) and speed[4] == 0.0
+
+
 def test_curve_speed_limits_equal_the_python_loop():
     rng = np.random.default_rng(3)
     paths = []

@@ -5,8 +5,10 @@ each object; along a ray, a nearer object casts a shadow whose top is the line f
 that object's roof, so a car behind a car still shows its upper part and a pedestrian its head,
 while a truck hides what is behind it. Buildings hide everything.
 
-The occlusion test is a plain loop compiled by numba (every target x ray x occluder, O(N^2) per
-sweep); tests/worlds/test_lidar.py holds it to a numpy version of the same equations.
+The occlusion test is a plain loop compiled by numba: each ray looks only at the objects in its
+bearing bin, nearest first, and stops at the first one not nearer than its target;
+tests/worlds/test_lidar.py holds it to a numpy version of the same equations (every target x ray x
+occluder).
 """
 
 from __future__ import annotations

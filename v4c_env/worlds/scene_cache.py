@@ -1,10 +1,10 @@
 """A persistent on-disk cache of synthetic scenes, keyed by the generator, the world config and the seed.
 
 A synthetic scene is a pure function of (split, index, SyntheticWorldConfig) and of the generator's
-code, so a scene generated once can be read back instead of generated again: about 20 ms against
-a few hundred. The key hashes the config, the split and index, the numpy version (whose random
-streams the generator draws) and the source files of the generator, so that editing the generator
-or the config never serves a stale scene.
+code, so a scene generated once can be read back instead of generated again: a default scene loads
+in about 7 ms of CPU against about 65 ms to generate it. The key hashes the config, the split and
+index, the numpy version (whose random streams the generator draws) and the source files of the
+generator, so that editing the generator or the config never serves a stale scene.
 
 Location: `$V4C_CACHE` if set (`off` disables the cache), else `$XDG_CACHE_HOME/v4c` or `~/.cache/v4c`;
 scenes go under `synthetic/`. Entries are compressed `.npz` files (no pickles), written to a

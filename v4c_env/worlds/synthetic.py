@@ -545,34 +545,21 @@ def _populate_street_furniture(city: City, config, rng, agents: _Agents) -> None
 # Simulation
 
 
-@dataclass(frozen=True)
-class _Paths:
-    """Every agent's path in one array: agent i's points are flat[start[i] : start[i] + count[i]],
-    PATH_STEP_M apart (two dummy points for standing agents)."""
-
-    flat: np.ndarray  # (P, 2)
-    start: np.ndarray  # (N,)
-    count: np.ndarray  # (N,)
-    heading: np.ndarray  # (P,) direction of travel at each point
-    speed_limit: np.ndarray  # (P,) m/s
-
-    @staticmethod
-    def of(agents: _Agents) -> _Paths:
-        paths = [p if p is not None else np.zeros((2, 2)) for p in agents.path]
-        count = np.array([len(p) for p in paths])
-        start = np.concatenate([[0], np.cumsum(count)[:-1]])
-        flat = np.concatenate(paths)
-        tangent = np.gradient(flat, axis=0)
-        # np.gradient's central differences straddle two paths at their ends: one-sided there instead.
-        first, last = start, start + count - 1
-        tangent[first] = flat[first + 1] - flat[first]
-        tangent[last] = flat[last] - flat[last - 1]
-        heading = np.arctan2(tangent[:, 1], tangent[:, 0])
-        return _Paths(flat, start, count, heading, curve_speed_limits(flat, start, count, PATH_STEP_M))
-
-    def arrays(self) -> tuple:
-        """(flat, start, count, heading, speed_limit), the form the traffic kernels take."""
-        return self.flat, self.start, self.count, self.heading, self.speed_limit
+def _paths(agents: _Agents) -> tuple:
+    """Every agent's path in one array, as the traffic kernels take them: (flat (P, 2), start (N,),
+    count (N,), heading (P,) direction of travel, speed_limit (P,) m/s); agent i's points are
+    flat[start[i] : start[i] + count[i]], PATH_STEP_M apart (two dummy points for standing agents)."""
+    paths = [p if p is not None else np.zeros((2, 2)) for p in agents.path]
+    count = np.array([len(p) for p in paths], dtype=np.int64)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
+    flat = np.concatenate(paths)
+    tangent = np.gradient(flat, axis=0)
+    # np.gradient's central differences straddle two paths at their ends: one-sided there instead.
+    first, last = start, start + count - 1
+    tangent[first] = flat[first + 1] - flat[first]
+    tangent[last] = flat[last] - flat[last - 1]
+    heading = np.arctan2(tangent[:, 1], tangent[:, 0])
+    return flat, start, count, heading, curve_speed_limits(flat, start, count, PATH_STEP_M)
 
 
 def _simulate(agents: _Agents, city: City, config: SyntheticWorldConfig, rng, scene_id: str) -> Scene:
@@ -582,10 +569,10 @@ def _simulate(agents: _Agents, city: City, config: SyntheticWorldConfig, rng, sc
     size = np.array(agents.size)
     rows = np.nonzero([p is not None and f is None for p, f in zip(agents.path, agents.follow)])[0]
     follow = [(i, *agents.follow[i]) for i in range(n) if agents.follow[i] is not None]
-    follow_rows, follow_leaders = (np.array([f[k] for f in follow], dtype=np.int64) for k in (0, 1))
-    followers = (follow_rows, follow_leaders, *(np.array([f[k] for f in follow], dtype=np.float64) for k in (2, 3)))
+    columns = list(zip(*follow)) or [()] * 4  # row, leader, s offset, lateral offset
+    followers = tuple(np.array(c, dtype=d) for c, d in zip(columns, (np.int64, np.int64, float, float)))
     standing = np.array([p is None for p in agents.path])
-    paths = _Paths.of(agents).arrays()
+    paths = _paths(agents)
     path_end = (paths[2] - 1) * PATH_STEP_M
     signals = (rng.uniform(0, 60, len(city.nodes)), rng.uniform(*config.signal_cycle_s, len(city.nodes)))
     waits = (flat_table(agents.stops, 3), flat_table(agents.holds, 4))
