@@ -13,6 +13,7 @@ def test_perf_env_reports_every_row(monkeypatch):
         row = result[name]
         assert row["steps"] == 40 and row["resets"] >= 1
         assert row["steps_per_s"] > 0 and row["steps_per_s_with_resets"] <= row["steps_per_s"]
+        assert row["steps_per_cpu_s_with_resets"] > 0
     assert result["memory_mb"]["steps"] == 40
     table = perf_env.format_table(result)
     assert "constant_velocity_no_targets" in table and "new_scenes" in table and "memory added" in table

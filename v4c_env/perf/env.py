@@ -4,7 +4,8 @@ One environment on one core (the process is pinned to a single CPU while it runs
 configuration (synthetic scenes, `valeo4cast` perception: about 60-90 detections per sweep, the
 AB3DMOT tracker, the map), driven by random and by constant-velocity actions. Reported: steps per
 second of `step()` alone and with the episode resets counted in (a reset simulates the perception
-of a whole scene), the time of one reset, and the resident memory the environment adds after
+of a whole scene; wall clock, and per second of process CPU time, which other jobs on a shared machine
+do not inflate), the time of one reset, and the resident memory the environment adds after
 10,000 steps. Another row drives the same scenes with `include_targets=False` (evaluation and
 benchmark runs, which need no finetuning targets), and the last one the default env, where every
 reset draws a new synthetic scene, generated (the on-disk scene cache off: a first run's cost).
@@ -33,18 +34,21 @@ def _rss_mb() -> float:
 
 def _drive(env, policy, steps: int) -> dict:
     step_time = reset_time = 0.0
+    cpu_time = 0.0  # step + reset, process CPU time: what a loaded machine does not inflate
     resets = 0
     detections = []
     obs, _ = env.reset(seed=0)
     for _ in range(steps):
         action = policy(obs)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         obs, _, terminated, truncated, _ = env.step(action)
         step_time += time.perf_counter() - t
         if terminated or truncated:
             t = time.perf_counter()
             obs, _ = env.reset()
             reset_time += time.perf_counter() - t
+        cpu_time += time.process_time() - c
+        if terminated or truncated:
             resets += 1
             detections.append(np.mean([len(d) for d in env.unwrapped.episode.detections]))
     return {
@@ -52,6 +56,7 @@ def _drive(env, policy, steps: int) -> dict:
         "resets": resets,
         "steps_per_s": steps / step_time,
         "steps_per_s_with_resets": steps / (step_time + reset_time),
+        "steps_per_cpu_s_with_resets": steps / cpu_time,
         "reset_s": reset_time / max(resets, 1),
         "detections_per_sweep": float(np.mean(detections)) if detections else float("nan"),
     }
@@ -120,7 +125,17 @@ def run(steps: int = STEPS) -> dict:
 
 
 def format_table(result: dict) -> str:
-    rows = [("actions", "steps", "steps/s (step)", "steps/s (with resets)", "reset (s)", "detections/sweep")]
+    rows = [
+        (
+            "actions",
+            "steps",
+            "steps/s (step)",
+            "steps/s (with resets)",
+            "per CPU s (with resets)",
+            "reset (s)",
+            "detections/sweep",
+        )
+    ]
     for name in ("random", "constant_velocity", "constant_velocity_no_targets", "constant_velocity_new_scenes"):
         r = result[name]
         rows.append(
@@ -129,6 +144,7 @@ def format_table(result: dict) -> str:
                 str(r["steps"]),
                 f"{r['steps_per_s']:.0f}",
                 f"{r['steps_per_s_with_resets']:.0f}",
+                f"{r['steps_per_cpu_s_with_resets']:.0f}",
                 f"{r['reset_s']:.3f}",
                 f"{r['detections_per_sweep']:.0f}",
             )
