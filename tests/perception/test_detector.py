@@ -16,13 +16,9 @@ from hypothesis import strategies as st
 
 from v4c_env.perception.config import CLUTTER_CLASS_PROB, PRESETS, DetectorModel, PerceptionConfig
 from v4c_env.perception.detector import (
-    _CLUTTER_CLASS_CDF,
-    _CROWD_RADIUS_M,
-    _ar1,
-    _Geometry,
-    _markov,
-    _side_of_ring,
-    _uniform,
+    CLUTTER_CLASS_CDF,
+    CROWD_RADIUS_M,
+    SceneGeometry,
     detect_scene,
     detection_probability,
     oracle_detections,
@@ -555,72 +551,27 @@ def test_crowd_neighbours_count_same_sweep_objects_within_radius():
     scene.valid[2, ::3] = False
     scene.valid[4] = False
     scene.valid[5, 1:] = False  # a sweep with a single object
-    got = _Geometry(scene).neighbours
+    got = SceneGeometry(scene).neighbours
     want = np.zeros(scene.valid.shape)
     for t in range(scene.num_sweeps):
         idx = np.flatnonzero(scene.valid[t])
         xy = scene.boxes[t, idx, :2]
         d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-        want[t, idx] = (d <= _CROWD_RADIUS_M).sum(axis=1) - 1
+        want[t, idx] = (d <= CROWD_RADIUS_M).sum(axis=1) - 1
     np.testing.assert_array_equal(got, want)
     assert want.max() > 0
 
 
 def test_clutter_class_draw_is_generator_choice():
-    """The clutter classes come from one uniform each through `_CLUTTER_CLASS_CDF`: the numbers
+    """The clutter classes come from one uniform each through `CLUTTER_CLASS_CDF`: the numbers
     Generator.choice(p=CLUTTER_CLASS_PROB) gives for the same draws."""
     for seed in range(20):
         a, b = np.random.default_rng(seed), np.random.default_rng(seed)
         for count in (1, 3, 40):
             want = a.choice(NUM_CLASSES, size=count, p=CLUTTER_CLASS_PROB)
-            got = np.searchsorted(_CLUTTER_CLASS_CDF, b.random(count), side="right")
+            got = np.searchsorted(CLUTTER_CLASS_CDF, b.random(count), side="right")
             np.testing.assert_array_equal(got, want)
         assert a.random() == b.random()  # the same numbers were used
-
-
-def _reference_ar1(rng, shape, rho):
-    """One AR(1) process as the plain recursion over time (the oracle of the batched `_ar1`)."""
-    eps = rng.standard_normal(shape)
-    out = np.empty(shape)
-    out[0] = eps[0]
-    for t in range(1, shape[0]):
-        out[t] = rho * out[t - 1] + np.sqrt(1.0 - rho * rho) * eps[t]
-    return out
-
-
-def test_ar1_processes_side_by_side_equal_one_recursion_each():
-    processes = [((5,), 0.85), ((5, 3), 0.9), ((2, 2), 0.0), ((4,), 0.9)]
-    for num_steps in (1, 2, 30):
-        got = _ar1(np.random.default_rng(3), num_steps, processes)
-        rng = np.random.default_rng(3)
-        for array, (shape, rho) in zip(got, processes):
-            np.testing.assert_array_equal(array, _reference_ar1(rng, (num_steps, *shape), rho))
-
-
-def _reference_markov(rng, shape, p_on, p_off):
-    """Two-state chains stepped sweep by sweep (the oracle of the loop-free `_markov`)."""
-    p_on = np.broadcast_to(np.clip(p_on, 0.0, 1.0), shape)
-    u = rng.random(shape)
-    state = np.empty(shape, dtype=bool)
-    denom = p_on[0] + p_off
-    state[0] = u[0] < np.divide(p_on[0], denom, out=np.zeros(shape[1:]), where=denom > 0)
-    for t in range(1, shape[0]):
-        state[t] = np.where(state[t - 1], u[t] >= p_off, u[t] < p_on[t])
-    return state
-
-
-@settings(max_examples=40, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(1, 60), st.integers(0, 12), st.sampled_from([0.0, 0.05, 0.3, 1.0]))
-def test_markov_equals_the_chain_stepped_in_time(seed, num_steps, n, p_off):
-    rng = np.random.default_rng(seed)
-    # Per-sweep and per-object rates, with the extremes 0 and 1 among them.
-    p_on = rng.choice([0.0, 0.02, 0.2, 0.7, 1.0, 1.5], size=(num_steps, n))
-    got = _markov(np.random.default_rng(seed + 1), (num_steps, n), p_on, p_off)
-    want = _reference_markov(np.random.default_rng(seed + 1), (num_steps, n), p_on, p_off)
-    np.testing.assert_array_equal(got, want)
-    rates = p_on[:1]  # broadcast from one row, as for the class confusion
-    got = _markov(np.random.default_rng(seed), (num_steps, n), rates, p_off)
-    np.testing.assert_array_equal(got, _reference_markov(np.random.default_rng(seed), (num_steps, n), rates, p_off))
 
 
 @settings(max_examples=40, deadline=None)
@@ -639,24 +590,3 @@ def test_close_pairs_are_the_same_group_pairs_within_the_radius(seed, n, num_gro
     want = {(a, b) for a, b in zip(*np.nonzero((dist <= 1.0) & (group[:, None] == group[None]))) if a < b}
     assert set(zip(i.tolist(), j.tolist())) == want and len(i) == len(want)
     np.testing.assert_array_equal(d, dist[i, j])
-
-
-def test_uniform_from_random_draws_is_generator_uniform():
-    """Clutter uniforms are drawn with `random()` and mapped by `_uniform`: the numbers
-    Generator.uniform gives for the same draws."""
-    for seed in range(20):
-        a, b = np.random.default_rng(seed), np.random.default_rng(seed)
-        for low, high in ((-1.0, 1.0), (-np.pi, np.pi), (0.3, 0.8)):
-            np.testing.assert_array_equal(_uniform(b.random(25), low, high), a.uniform(low, high, 25))
-        assert a.random() == b.random()
-
-
-def test_side_of_ring_from_float32_draws_is_generator_integers():
-    """The clutter's ring side comes from a float32 uniform through `_side_of_ring`: the numbers
-    Generator.integers(0, 4) gives, also when 32-bit draws interleave with 64-bit ones (the bit
-    generator keeps half of a 64-bit draw for the next 32-bit one)."""
-    a, b = np.random.default_rng(7), np.random.default_rng(7)
-    for count in [1, 2, 3, 5, 1, 8, 13, 1, 1, 4] * 20:
-        np.testing.assert_array_equal(_side_of_ring(b.random(count, dtype=np.float32)), a.integers(0, 4, count))
-        np.testing.assert_array_equal(b.random(count), a.random(count))
-    assert a.random() == b.random()

@@ -42,6 +42,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy.special import expit, ndtr
 
+from v4c_env.geometry import wrap_angle
+from v4c_env.perception import detector_kernels as kernels
 from v4c_env.perception.config import (
     CLASS_CONFUSION_WEIGHT_BY_ID,
     CLASS_DETECTION_LOGIT_BY_ID,
@@ -54,20 +56,20 @@ from v4c_env.perception.config import (
 )
 from v4c_env.perception.detections import Detections
 from v4c_env.perception.ensemble import close_pairs, ensemble_sweeps
-from v4c_env.scene import Scene, wrap_angle
+from v4c_env.scene import Scene
 from v4c_env.taxonomy import NUM_CLASSES
 
 # Probability that a live clutter object is output in a given sweep of its life.
-_CLUTTER_EMISSION_PROB = 0.85
+CLUTTER_EMISSION_PROB = 0.85
 # Clutter closer than this to the ego is implausible (the ego's own returns are removed).
-_CLUTTER_MIN_RANGE_M = 3.0
+CLUTTER_MIN_RANGE_M = 3.0
 # Objects closer than this to one another are told apart less reliably (merged or missed).
-_CROWD_RADIUS_M = 1.5
+CROWD_RADIUS_M = 1.5
 # Ghosts keep their object's class with this probability, else take a confusable class.
-_GHOST_SAME_CLASS_PROB = 0.7
+GHOST_SAME_CLASS_PROB = 0.7
 # Inverse CDF of the clutter classes, as Generator.choice(p=CLUTTER_CLASS_PROB) builds it.
-_CLUTTER_CLASS_CDF = CLUTTER_CLASS_PROB.cumsum()
-_CLUTTER_CLASS_CDF /= _CLUTTER_CLASS_CDF[-1]
+CLUTTER_CLASS_CDF = CLUTTER_CLASS_PROB.cumsum()
+CLUTTER_CLASS_CDF /= CLUTTER_CLASS_CDF[-1]
 
 
 def validate_scene(scene: Scene) -> None:
@@ -160,7 +162,7 @@ def detect_scene(scene: Scene, config: PerceptionConfig, rng: np.random.Generato
     if config.oracle:
         return oracle_detections(scene)
 
-    geometry = _Geometry(scene, config.accumulated_sweeps)
+    geometry = SceneGeometry(scene, config.accumulated_sweeps)
     shared = shared_errors(scene, config, rng)
     raw = [simulate_model(scene, config, model, rng, shared, geometry) for model in config.models]
 
@@ -214,7 +216,7 @@ class SharedErrors:
     alternative: np.ndarray
 
 
-def _confusion_rate(config: PerceptionConfig, cls: np.ndarray) -> np.ndarray:
+def confusion_rate(config: PerceptionConfig, cls: np.ndarray) -> np.ndarray:
     """(N,) per-sweep probability of starting a confusion, 0 for classes with no similar class."""
     has_partner = np.array([len(CONFUSION_PARTNERS[k]) > 0 for k in cls], dtype=bool)
     return config.confusion_rate * config.noise_level * CLASS_CONFUSION_WEIGHT_BY_ID[cls] * has_partner
@@ -225,7 +227,7 @@ def shared_errors(scene: Scene, config: PerceptionConfig, rng: np.random.Generat
     shape = (scene.num_sweeps, scene.num_tracks)
     cls = scene.class_ids.astype(np.int64)
     (latent,) = _ar1(rng, scene.num_sweeps, [((scene.num_tracks,), config.miss_correlation)])
-    rate = config.confusion_share * _confusion_rate(config, cls)
+    rate = config.confusion_share * confusion_rate(config, cls)
     confused = _markov(rng, shape, rate[None, :], config.confusion_exit)
     pick = rng.random(scene.num_tracks)
     alternative = np.array(
@@ -238,9 +240,9 @@ def shared_errors(scene: Scene, config: PerceptionConfig, rng: np.random.Generat
     return SharedErrors(latent, confused, alternative)
 
 
-class _Geometry:
+class SceneGeometry:
     """Per sweep and track: ego-frame centres (T, N, 3), 2-D range (T, N), LiDAR points (T, N),
-    neighbours (T, N): other annotated objects within `_CROWD_RADIUS_M` (crowds, bike racks).
+    neighbours (T, N): other annotated objects within `CROWD_RADIUS_M` (crowds, bike racks).
 
     `points` is what the detector sees of an object: the mean of its annotated points
     (`Scene.visibility`) over the last `accumulated_sweeps` sweeps (fewer at the start of the log),
@@ -248,16 +250,14 @@ class _Geometry:
     """
 
     def __init__(self, scene: Scene, accumulated_sweeps: int = 1) -> None:
-        rel = scene.boxes[..., :3] - scene.ego_translation[:, None, :]
-        # city_R_ego^T maps city offsets into the ego frame.
-        self.ego_xyz = np.einsum("tji,tnj->tni", scene.ego_rotation, rel)
-        # Padding rows hold zeros, i.e. the city origin, kilometres away: keep their range at 0.
-        self.range = np.where(scene.valid, np.linalg.norm(rel[..., :2], axis=-1), 0.0)
+        self.ego_xyz, self.range = kernels.ego_frame(
+            scene.boxes, scene.ego_translation, scene.ego_rotation, scene.valid
+        )
         self.points = accumulated_points(scene.visibility, scene.valid, accumulated_sweeps)
         self.neighbours = np.zeros(scene.valid.shape)
         t, n = np.nonzero(scene.valid)
         # Each pair of one sweep within the radius (inclusive) is a neighbour of both ends.
-        i, j, _ = close_pairs(scene.boxes[t, n, :2], t, _CROWD_RADIUS_M)
+        i, j, _ = close_pairs(scene.boxes[t, n, :2], t, CROWD_RADIUS_M)
         self.neighbours[t, n] = np.bincount(np.concatenate([i, j]), minlength=len(t))
 
 
@@ -281,47 +281,23 @@ def accumulated_points(visibility: np.ndarray, valid: np.ndarray, num_sweeps: in
 
 def _ar1(rng: np.random.Generator, num_steps: int, processes: list[tuple[tuple, float]]) -> list[np.ndarray]:
     """Stationary unit-variance AR(1) processes along axis 0: one (num_steps, *shape) array per
-    (shape, rho) of `processes`, their innovations drawn from `rng` one process after the other.
-
-    The processes run side by side through one recursion (rho per column): one Python loop over
-    time for all of them, with the same draws and arithmetic as one recursion each.
-    """
-    sizes = [math.prod(shape) for shape, _ in processes]
-    eps = np.concatenate([rng.standard_normal((num_steps, size)) for size in sizes], axis=1)
-    rho = np.repeat([rho for _, rho in processes], sizes)
-    # The innovations, to which the recursion adds the memory in place.
-    out = np.sqrt(1.0 - rho * rho) * eps
-    out[0] = eps[0]
-    for t in range(1, num_steps):
-        out[t] += rho * out[t - 1]
-    blocks = np.split(out, np.cumsum(sizes)[:-1], axis=1)
-    return [block.reshape(num_steps, *shape) for block, (shape, _) in zip(blocks, processes)]
+    (shape, rho) of `processes`, their innovations drawn from `rng` one process after the other."""
+    out = []
+    for shape, rho in processes:
+        eps = rng.standard_normal((num_steps, math.prod(shape)))
+        out.append(kernels.ar1(eps, float(rho)).reshape(num_steps, *shape))
+    return out
 
 
 def _markov(rng: np.random.Generator, shape: tuple, p_on: np.ndarray, p_off: float) -> np.ndarray:
     """(T, N) bool two-state chains along axis 0, started from their stationary law.
 
-    p_on: per-sweep probability of switching on, broadcastable to (T, N); p_off: of switching off.
+    p_on: per-sweep probability of switching on, (1, N) or (T, N) (clipped to [0, 1]); p_off: of
+    switching off.
     """
-    p_on = np.broadcast_to(np.clip(p_on, 0.0, 1.0), shape)
-    u = rng.random(shape)
-    denom = p_on[0] + p_off
-    stationary = np.divide(p_on[0], denom, out=np.zeros(shape[1:]), where=denom > 0)
-    # A step is state[t] = (u[t] >= p_off) if state[t - 1] else (u[t] < p_on[t]). Where the two
-    # tests agree, the new state is their answer whatever the old one was (a reset); where only the
-    # second holds, the state flips; otherwise it stays. So each state is its last reset's value,
-    # flipped once per flip since, which needs no loop over time: with parity[t] the parity of the
-    # flips up to t, state[t] = value[l] ^ parity[l] ^ parity[t] for the last reset l <= t.
-    stay_on = u >= p_off
-    switch_on = u < p_on
-    reset = stay_on == switch_on
-    reset[0] = True
-    value = stay_on.copy()
-    value[0] = u[0] < stationary
-    parity = np.logical_xor.accumulate(switch_on & ~stay_on, axis=0)
-    steps = np.arange(shape[0], dtype=np.int32).reshape((-1,) + (1,) * (len(shape) - 1))
-    last_reset = np.maximum.accumulate(np.where(reset, steps, 0), axis=0)
-    return np.take_along_axis(value ^ parity, last_reset, axis=0) ^ parity
+    p_on = np.asarray(p_on, dtype=np.float64)
+    rows = p_on if p_on.shape == (1, shape[1]) else np.broadcast_to(p_on, shape)
+    return kernels.markov(rng.random(shape), rows, float(p_off))
 
 
 def detection_probability(
@@ -402,14 +378,14 @@ def simulate_model(
     model: DetectorModel,
     rng: np.random.Generator,
     shared: SharedErrors,
-    geometry: _Geometry | None = None,
+    geometry: SceneGeometry | None = None,
 ) -> RawDetections:
     """One detector's raw output (before ensembling), all sweeps.
 
     Args:
         shared: the error processes the models share (`shared_errors`).
     """
-    geometry = geometry or _Geometry(scene, config.accumulated_sweeps)
+    geometry = geometry or SceneGeometry(scene, config.accumulated_sweeps)
     T, N = scene.num_sweeps, scene.num_tracks
     cls = scene.class_ids.astype(np.int64)
     r, points = geometry.range, geometry.points
@@ -417,109 +393,121 @@ def simulate_model(
     fp = config.effective_false_positives * model.false_positive_scale
     nl = config.noise_level
 
+    # Every error process is drawn for every (sweep, track), in this order, which keeps the random
+    # stream fixed; they are evaluated only where the model outputs a box.
+    rho_miss, rho_loc = config.miss_correlation, config.localization_correlation
+    # The model's own miss latent, then its centre, size and yaw errors (time-correlated).
+    own, e_centre, e_size, e_yaw = _ar1(
+        rng, T, [((N,), rho_miss), ((N, 3), rho_loc), ((N, 3), rho_loc), ((N,), rho_loc)]
+    )
+    sparse_grid = 1.0 / np.sqrt(1.0 + points)
+    # Sparse objects show no clear front or back: flips start more often with fewer points.
+    flipped = _markov(rng, (T, N), config.yaw_flip_rate * nl * 4.0 * sparse_grid, config.yaw_flip_exit)
+    # Models trained on the same data confuse the same objects: a shared chain plus their own.
+    own_rate = (1.0 - config.confusion_share) * confusion_rate(config, cls)
+    confused_grid = shared.confused | _markov(rng, (T, N), own_rate[None, :], config.confusion_exit)
+    score_noise = rng.standard_normal((T, N))
+    ghost_u = rng.random((T, N))
+    ghost_offset = rng.normal(0.0, config.ghost_offset_m, (T, N, 2))
+    ghost_scale = rng.uniform(*config.ghost_score_factor, (T, N))
+    ghost_same = rng.random((T, N)) < GHOST_SAME_CLASS_PROB
+    ghost_log_size = rng.normal(0.0, 0.1, (T, N, 3))
+    ghost_flip = rng.random((T, N)) < 0.2
+
     # --- misses -----------------------------------------------------------------------------
     in_grid = (
         scene.valid
         & (np.abs(geometry.ego_xyz[..., 0]) < model.range_m)
         & (np.abs(geometry.ego_xyz[..., 1]) < model.range_m)
     )
-    p_detect = detection_probability(config, model, cls[None, :], points, r, geometry.neighbours)
-    # The model's own miss latent, then its centre, size and yaw errors (time-correlated).
-    rho_miss, rho_loc = config.miss_correlation, config.localization_correlation
-    own, e_centre, e_size, e_yaw = _ar1(
-        rng, T, [((N,), rho_miss), ((N, 3), rho_loc), ((N, 3), rho_loc), ((N,), rho_loc)]
+    # Flat sweep-major indices into (T, N) (np.nonzero's order): the objects in the grid, and of
+    # them the ones found, the boxes output.
+    candidates = np.flatnonzero(in_grid)
+    p_detect = detection_probability(
+        config,
+        model,
+        cls[candidates % N],
+        points.reshape(-1)[candidates],
+        r.reshape(-1)[candidates],
+        geometry.neighbours.reshape(-1)[candidates],
     )
     share = config.model_miss_share
-    latent = np.sqrt(share) * shared.miss_latent + np.sqrt(1.0 - share) * own
-    detected = in_grid & (ndtr(latent) < p_detect)
-
-    # Every error process is drawn for every (sweep, track), which keeps the random stream fixed,
-    # but evaluated only where the model outputs a box: at (td, nd), sweep-major (np.nonzero's order).
-    td, nd = np.nonzero(detected)
+    latent = (
+        np.sqrt(share) * shared.miss_latent.reshape(-1)[candidates] + np.sqrt(1.0 - share) * own.reshape(-1)[candidates]
+    )
+    flat = candidates[ndtr(latent) < p_detect]
+    nd = flat % N
     box_cls = cls[nd]
-    box_points = points[td, nd]
+    true_boxes = scene.boxes.reshape(T * N, 7)[flat]
+    yaw_true = true_boxes[:, 6].copy()
     # Range enters every error term as (r / 50 m) ** range_power.
-    far = (r[td, nd] / 50.0) ** config.range_power
-    sparse_grid = 1.0 / np.sqrt(1.0 + points)
-    sparse = sparse_grid[td, nd]
+    far = (r.reshape(-1)[flat] / 50.0) ** config.range_power
 
     # --- localisation -----------------------------------------------------------------------
-    sigma_c = loc * (config.centre_sigma_m + config.centre_sigma_per_50m * far + config.centre_sigma_sparse_m * sparse)
-    box_e_centre = e_centre[td, nd]
-    yaw_true = scene.boxes[td, nd, 6]
-    # Boxes are less certain along their length than across it.
-    along = 1.25 * sigma_c * box_e_centre[:, 0]
-    across = 0.7 * sigma_c * box_e_centre[:, 1]
-    c, s = np.cos(yaw_true), np.sin(yaw_true)
-    centre = scene.boxes[td, nd, :3]
-    centre[:, 0] += c * along - s * across
-    centre[:, 1] += s * along + c * across
-    centre[:, 2] += 0.5 * sigma_c * box_e_centre[:, 2]
-    size_sigma = loc * config.size_sigma_log * (1.0 + far + sparse)
-    size = scene.boxes[td, nd, 3:6] * np.exp(size_sigma[:, None] * e_size[td, nd])
-    sigma_yaw = (
-        loc
-        * (config.yaw_sigma_rad + config.yaw_sigma_per_50m * far + config.yaw_sigma_sparse_rad * sparse)
-        * CLASS_YAW_AMBIGUITY_BY_ID[box_cls]
+    centre, size_exponent, yaw = kernels.true_boxes(
+        flat,
+        scene.boxes,
+        e_centre,
+        e_size,
+        e_yaw,
+        far,
+        sparse_grid.reshape(-1)[flat],
+        np.cos(yaw_true),
+        np.sin(yaw_true),
+        loc,
+        np.array([config.centre_sigma_m, config.centre_sigma_per_50m, config.centre_sigma_sparse_m]),
+        config.size_sigma_log,
+        np.array([config.yaw_sigma_rad, config.yaw_sigma_per_50m, config.yaw_sigma_sparse_rad]),
+        CLASS_YAW_AMBIGUITY_BY_ID[box_cls],
+        flipped,
     )
-    # Sparse objects show no clear front or back: flips start more often with fewer points.
-    flipped = _markov(rng, (T, N), config.yaw_flip_rate * nl * 4.0 * sparse_grid, config.yaw_flip_exit)
-    yaw = wrap_angle(yaw_true + sigma_yaw * e_yaw[td, nd] + np.pi * flipped[td, nd])
+    size = true_boxes[:, 3:6] * np.exp(size_exponent)
+    yaw = wrap_angle(yaw)
 
     # --- classification ---------------------------------------------------------------------
-    # Models trained on the same data confuse the same objects: a shared chain plus their own.
-    own_rate = (1.0 - config.confusion_share) * _confusion_rate(config, cls)
-    confused_grid = shared.confused | _markov(rng, (T, N), own_rate[None, :], config.confusion_exit)
-    confused = confused_grid[td, nd]
-    alternative = shared.alternative
-    label = np.where(confused, alternative[nd], box_cls)
+    confused = confused_grid.reshape(-1)[flat]
+    label = np.where(confused, shared.alternative[nd], box_cls)
 
     # --- scores -----------------------------------------------------------------------------
-    score_noise = rng.standard_normal((T, N))
-    error = np.sqrt(np.mean(box_e_centre**2, axis=-1))
-    score_logit = (
-        config.score_logit_base
-        + config.score_visibility_gain * np.log1p(box_points)
-        - config.score_range_gain * far
-        - config.score_error_gain * error
-        + 0.5 * CLASS_DETECTION_LOGIT_BY_ID[box_cls]
-        - 0.5 * confused
-        + model.score_bias
-        + config.score_noise * score_noise[td, nd]
+    coefficients = (
+        config.score_logit_base,
+        config.score_visibility_gain,
+        config.score_range_gain,
+        config.score_error_gain,
+        model.score_bias,
+        config.score_noise,
     )
-    score = expit(score_logit)
+    log_points = np.log1p(points.reshape(-1)[flat])
+    class_logit = CLASS_DETECTION_LOGIT_BY_ID[box_cls]
+    score = expit(
+        kernels.score_logits(flat, e_centre, log_points, far, class_logit, confused, score_noise, coefficients)
+    )
 
     # --- ghosts -----------------------------------------------------------------------------
-    ghost_u = rng.random((T, N))
-    ghost_offset = rng.normal(0.0, config.ghost_offset_m, (T, N, 2))
-    ghost_scale = rng.uniform(*config.ghost_score_factor, (T, N))
-    ghost_same = rng.random((T, N)) < _GHOST_SAME_CLASS_PROB
-    ghost_log_size = rng.normal(0.0, 0.1, (T, N, 3))
-    ghost_flip = rng.random((T, N)) < 0.2
     p_ghost = np.clip(config.ghost_rate * fp * (1.0 + far), 0.0, 1.0)
-    # The boxes with a ghost, as indices into the boxes and as (sweep, track).
-    g = np.flatnonzero(ghost_u[td, nd] < p_ghost)
-    tg, ng = td[g], nd[g]
+    # The boxes with a ghost, as indices into the boxes and into (T, N).
+    g = np.flatnonzero(ghost_u.reshape(-1)[flat] < p_ghost)
+    fg = flat[g]
     ghost_centre = centre[g]
-    ghost_centre[:, :2] += ghost_offset[tg, ng]
+    ghost_centre[:, :2] += ghost_offset.reshape(-1, 2)[fg]
     ghost_boxes = np.concatenate(
         [
             ghost_centre,
-            size[g] * np.exp(ghost_log_size[tg, ng]),
-            wrap_angle(yaw[g] + np.pi * ghost_flip[tg, ng])[:, None],
+            size[g] * np.exp(ghost_log_size.reshape(-1, 3)[fg]),
+            wrap_angle(yaw[g] + np.pi * ghost_flip.reshape(-1)[fg])[:, None],
         ],
         axis=1,
     )
-    ghost_labels = np.where(ghost_same[tg, ng], label[g], alternative[ng])
+    ghost_labels = np.where(ghost_same.reshape(-1)[fg], label[g], shared.alternative[nd[g]])
 
     clutter = _clutter(scene, config, model, rng, fp)
 
     return RawDetections(
-        np.concatenate([td, tg, clutter.sweep]),
+        np.concatenate([flat // N, fg // N, clutter.sweep]),
         np.concatenate([np.concatenate([centre, size, yaw[:, None]], axis=1), ghost_boxes, clutter.boxes]),
         np.concatenate([label, ghost_labels, clutter.class_ids]).astype(np.int16),
-        np.concatenate([score, score[g] * ghost_scale[tg, ng], clutter.scores]),
-        np.concatenate([nd, ng, clutter.gt_index]).astype(np.int32),
+        np.concatenate([score, score[g] * ghost_scale.reshape(-1)[fg], clutter.scores]),
+        np.concatenate([nd, nd[g], clutter.gt_index]).astype(np.int32),
     )
 
 
@@ -528,97 +516,50 @@ def _clutter(
 ) -> RawDetections:
     """Clutter false positives of one model: static objects born at a Poisson rate proportional to
     the grid's area, uniform over it (so most lie at range), living a geometric number of sweeps,
-    each shown in a sweep of its life with `_CLUTTER_EMISSION_PROB`, with a jittered centre."""
-    T = scene.num_sweeps
+    each shown in a sweep of its life with `CLUTTER_EMISSION_PROB`, with a jittered centre."""
     rate = config.clutter_per_sweep * fp * (model.range_m / 54.0) ** 2
-    death = 1.0 / config.clutter_lifetime_sweeps
-    # The loop makes the draws, sweep by sweep in a fixed order (the live count sets their sizes);
-    # the arithmetic on them is done once for the scene afterwards.
-    births: list[tuple[int, tuple]] = []
-    alive = np.zeros(0, dtype=np.int64)  # the live objects, by birth order
-    num_born = 0
-    live, shown_u, jitter, score_noise = [], [], [], []
-    for t in range(T):
-        if len(alive):
-            alive = alive[rng.random(len(alive)) >= death]
-        count = rng.poisson(rate)
-        if count:
-            births.append((t, _draw_clutter_births(rng, count)))
-            alive = np.concatenate([alive, np.arange(num_born, num_born + count)])
-            num_born += count
-        live.append(alive)
-        shown_u.append(rng.random(len(alive)))
-        jitter.append(rng.normal(0.0, 0.1, (len(alive), 2)))
-        score_noise.append(rng.standard_normal(len(alive)))
-
+    # The live count sets the sizes of the draws, so they are made sweep by sweep, in a compiled
+    # loop; the arithmetic on them is done once for the scene afterwards.
+    births, (row_sweep, row_id, shown_u, jitter, score_noise) = kernels.clutter_draws(
+        rng, scene.num_sweeps, rate, 1.0 / config.clutter_lifetime_sweeps
+    )
     objects, classes, logits = _clutter_objects(scene, config, model, births)
-    shown_rows = np.concatenate(shown_u) < _CLUTTER_EMISSION_PROB
-    ids = np.concatenate(live)[shown_rows]
+    shown = shown_u < CLUTTER_EMISSION_PROB
+    ids = row_id[shown]
     boxes = objects[ids]
-    boxes[:, :2] += np.concatenate(jitter)[shown_rows]
-    scores = expit(logits[ids] + 0.3 * np.concatenate(score_noise)[shown_rows] + model.score_bias)
-    sweep = np.repeat(np.arange(T), [len(a) for a in live])[shown_rows]
-    return RawDetections(sweep, boxes, classes[ids].astype(np.int16), scores, np.full(len(ids), -1, dtype=np.int32))
-
-
-def _draw_clutter_births(rng: np.random.Generator, count: int) -> tuple[np.ndarray, ...]:
-    """The random numbers of `count` new clutter objects, in their draw order (see `_clutter_objects`).
-
-    Uniforms on [low, high) are drawn as `random()` and mapped later, which is how
-    Generator.uniform makes them (low + (high - low) * random()): the along-side position and the
-    class, adjacent in the stream, then come from one call. The side is drawn as a float32 uniform
-    (see `_side_of_ring`), which costs a fraction of Generator.integers's overhead.
-    """
-    radius = rng.random(count)  # Chebyshev radius
-    side_u = rng.random(count, dtype=np.float32)  # side of the square ring
-    along, class_u = rng.random((2, count))  # position along the side; class (as Generator.choice(p=...) draws it)
-    log_size = rng.normal(0.0, 0.15, (count, 3))
-    yaw_u = rng.random(count)
-    logit_noise = rng.standard_normal(count)
-    return radius, side_u, along, class_u, log_size, yaw_u, logit_noise
+    boxes[:, :2] += jitter[shown]
+    scores = expit(logits[ids] + 0.3 * score_noise[shown] + model.score_bias)
+    return RawDetections(
+        row_sweep[shown], boxes, classes[ids].astype(np.int16), scores, np.full(len(ids), -1, dtype=np.int32)
+    )
 
 
 def _clutter_objects(
-    scene: Scene, config: PerceptionConfig, model: DetectorModel, births: list[tuple[int, tuple]]
+    scene: Scene, config: PerceptionConfig, model: DetectorModel, births: tuple[np.ndarray, ...]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Boxes (B, 7, city frame), class ids (B,) and score logits (B,) of the clutter born in
-    `births`: (sweep, `_draw_clutter_births` draws) in birth order."""
-    if not births:
+    `births` (`detector_kernels.clutter_draws`'s, in birth order)."""
+    sweep, radius, side, along, class_u, log_size, yaw, logit_noise = births
+    if not len(sweep):
         return np.zeros((0, 7)), np.zeros(0, dtype=np.int64), np.zeros(0)
-    radius, side_u, along_u, class_u, log_size, yaw_u, logit_noise = (
-        np.concatenate(column) for column in zip(*(draws for _, draws in births))
-    )
-    side = _side_of_ring(side_u)
-    along = _uniform(along_u, -1.0, 1.0)
-    yaw = _uniform(yaw_u, -np.pi, np.pi)
     xy_ego = _clutter_positions(radius, side, along, model.range_m, config.clutter_range_power)
-    near = np.linalg.norm(xy_ego, axis=1) < _CLUTTER_MIN_RANGE_M
-    xy_ego[near] = np.sign(xy_ego[near] + 1e-9) * _CLUTTER_MIN_RANGE_M
-    cls = np.searchsorted(_CLUTTER_CLASS_CDF, class_u, side="right")
+    near = np.linalg.norm(xy_ego, axis=1) < CLUTTER_MIN_RANGE_M
+    xy_ego[near] = np.sign(xy_ego[near] + 1e-9) * CLUTTER_MIN_RANGE_M
+    # As Generator.choice(p=CLUTTER_CLASS_PROB) maps its uniforms.
+    cls = np.searchsorted(CLUTTER_CLASS_CDF, class_u, side="right")
     size = CLASS_MEAN_SIZE_BY_ID[cls] * np.exp(log_size)
     ego = np.concatenate([xy_ego, (size[:, 2:3] / 2.0) - 0.3], axis=1)
-    # Into the city frame with one product per sweep: BLAS's rounding depends on the shapes of the
-    # product, and these keep the calibrated numbers.
+    # Into the city frame with one product per birth sweep: BLAS's rounding depends on the shapes
+    # of the product, and these keep the calibrated numbers.
     xyz = np.empty_like(ego)
+    ends = np.flatnonzero(np.r_[sweep[1:] != sweep[:-1], True]) + 1
     start = 0
-    for t, draws in births:
-        rows = slice(start, start + len(draws[0]))
-        xyz[rows] = ego[rows] @ scene.ego_rotation[t].T + scene.ego_translation[t]
-        start = rows.stop
+    for end in ends.tolist():
+        t = sweep[start]
+        xyz[start:end] = ego[start:end] @ scene.ego_rotation[t].T + scene.ego_translation[t]
+        start = end
     boxes = np.concatenate([xyz, size, yaw[:, None]], axis=1)
     return boxes, cls, config.clutter_score_logit + 0.7 * logit_noise
-
-
-def _uniform(u: np.ndarray, low: float, high: float) -> np.ndarray:
-    """Uniforms on [low, high) from `random()` draws `u`, with Generator.uniform's arithmetic."""
-    return low + (high - low) * u
-
-
-def _side_of_ring(u: np.ndarray) -> np.ndarray:
-    """int64 in 0..3 from float32 `random()` draws: what Generator.integers(0, 4) gives for the
-    same 32-bit draws (both keep their top bits: Lemire's method for a power of 2 the top 2,
-    a float32 uniform the top 24, exactly, so 4 * u truncates to the top 2)."""
-    return (u * 4).astype(np.int64)
 
 
 def _clutter_positions(
