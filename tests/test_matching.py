@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from v4c_env.matching import STRATEGIES, assign, distances, match
+from v4c_env.matching import STRATEGIES, assign, distances, match, match_all
 
 
 def still(points, h=4):
@@ -112,12 +112,6 @@ def test_past_distance_is_the_mean_over_shared_steps(p, g, h, seed):
                 assert d[i, j] == pytest.approx(expected, rel=1e-12)
             else:
                 assert np.isinf(d[i, j])
-    for over in ("t0", "past"):  # pruning (max_m) keeps every distance below max_m, bit for bit
-        full = distances(track_xy, track_mask, gt_xy, gt_mask, over)
-        pruned = distances(track_xy, track_mask, gt_xy, gt_mask, over, max_m=1.0)
-        near = full < 1.0
-        np.testing.assert_array_equal(pruned[near], full[near])
-        assert (pruned[~near] >= 1.0).all()
     for strategy in ("one_to_one_past", "many_to_one_past"):
         m = match(track_xy, track_mask, gt_xy, gt_mask, strategy)
         assert (m.distance[m.matched] < 2.0).all()
@@ -144,3 +138,31 @@ def test_many_to_one_takes_the_nearest(track_points, gt_points):
             assert result.distance[i] == d[i].min()
         else:
             assert result.gt_index[i] == -1
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.integers(0, 12),
+    st.integers(0, 12),
+    st.integers(1, 25),
+    st.sampled_from([0.5, 2.0, 5.0]),
+    st.integers(0, 2**31 - 1),
+)
+def test_match_all_is_each_strategy_matched_alone(p, g, h, threshold, seed):
+    """The compiled pass (shared distances, pruning, many-to-one) against the numpy definitions."""
+    rng = np.random.default_rng(seed)
+    track_xy = rng.normal(0, 2, (p, h, 2)) + rng.normal(0, 3, (p, 1, 2))
+    gt_xy = rng.normal(0, 2, (g, h, 2))
+    if p and g:  # exact ties and coincident points
+        gt_xy[0] = track_xy[0]
+        track_xy[-1] = track_xy[0]
+    track_xy = np.round(track_xy, int(rng.integers(0, 3)))
+    track_mask, gt_mask = rng.random((p, h)) < 0.7, rng.random((g, h)) < 0.7
+    got = match_all(track_xy, track_mask, gt_xy, gt_mask, threshold)
+    assert list(got) == list(STRATEGIES)
+    for strategy in STRATEGIES:
+        expected = match(track_xy, track_mask, gt_xy, gt_mask, strategy, threshold)
+        np.testing.assert_array_equal(got[strategy].gt_index, expected.gt_index)
+        np.testing.assert_array_equal(got[strategy].distance, expected.distance)
+    with pytest.raises(ValueError, match="histories disagree"):
+        match_all(track_xy, track_mask[:, :0], gt_xy, gt_mask, threshold)

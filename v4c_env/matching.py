@@ -21,8 +21,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+
+from v4c_env.summation import pairwise_sum
 
 STRATEGIES: tuple[str, ...] = ("one_to_one_t0", "one_to_one_past", "many_to_one_t0", "many_to_one_past")
 DEFAULT_THRESHOLD_M = 2.0
@@ -51,9 +54,10 @@ def distances(
     gt_xy: np.ndarray,
     gt_mask: np.ndarray,
     over: str,
-    max_m: float = np.inf,
 ) -> np.ndarray:
     """(P, G) distances between tracks and ground truth, inf where they cannot be compared.
+
+    The plain numpy definition (and the oracle of `match_all`'s compiled pass).
 
     Args:
         track_xy: (P, H, 2) centres over the history, the last step being now.
@@ -61,62 +65,33 @@ def distances(
         gt_xy: (G, H, 2), the same sweeps.
         gt_mask: (G, H) bool.
         over: "t0" (the last step only) or "past" (mean over the steps both exist at).
-        max_m: distances of at least max_m may be reported as inf (it spares the mean over the past
-            of pairs that are provably that far apart).
     """
-    p, g = len(track_xy), len(gt_xy)
-    for name, value in (("track_xy", track_xy), ("gt_xy", gt_xy)):
-        if np.ndim(value) != 3 or np.shape(value)[2] != 2:
-            raise ValueError(f"{name} must have shape (n, H, 2), got {np.shape(value)}")
-    h = track_xy.shape[1]
-    if gt_xy.shape[1] != h or np.shape(track_mask) != (p, h) or np.shape(gt_mask) != (g, h):
-        raise ValueError(
-            f"histories disagree: track_xy {track_xy.shape}, track_mask {np.shape(track_mask)}, "
-            f"gt_xy {gt_xy.shape}, gt_mask {np.shape(gt_mask)}"
-        )
+    _check_histories(track_xy, track_mask, gt_xy, gt_mask)
     if over not in ("t0", "past"):
         raise ValueError(f"distance must be 't0' or 'past', got {over!r}")
     if over == "t0":
         diff = track_xy[:, None, -1] - gt_xy[None, :, -1]
         d = np.sqrt(np.einsum("pgc,pgc->pg", diff, diff))
         return np.where(track_mask[:, None, -1] & gt_mask[None, :, -1], d, np.inf)
-    out = np.full((p, g), np.inf)
-    rows, cols = _candidate_pairs(track_xy, track_mask, gt_xy, gt_mask, max_m)
-    both = track_mask[rows] & gt_mask[cols]  # (K, H)
-    diff = track_xy[rows] - gt_xy[cols]
-    d = np.sqrt(np.einsum("khc,khc->kh", diff, diff))
+    both = track_mask[:, None] & gt_mask[None]  # (P, G, H)
+    diff = track_xy[:, None] - gt_xy[None]
+    d = np.sqrt(np.einsum("pghc,pghc->pgh", diff, diff))
     count = both.sum(axis=-1)
     total = np.where(both, d, 0.0).sum(axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        out[rows, cols] = np.where(count > 0, total / count, np.inf)
-    return out
+        return np.where(count > 0, total / count, np.inf)
 
 
-def _candidate_pairs(track_xy, track_mask, gt_xy, gt_mask, max_m) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, cols) of the pairs whose distance may be below max_m: all pairs sharing a step, less
-    those whose histories lie in discs more than max_m apart (every step's distance, hence the mean,
-    is at least the gap between the discs)."""
-    shares = (track_mask.astype(np.float32) @ gt_mask.T.astype(np.float32)) > 0
-    if np.isfinite(max_m):
-        tc, tr = _disc(track_xy, track_mask)
-        gc, gr = _disc(gt_xy, gt_mask)
-        diff = tc[:, None] - gc[None]
-        gap = np.sqrt(np.einsum("pgc,pgc->pg", diff, diff)) - tr[:, None] - gr[None]
-        shares &= gap < max_m + 1e-6 * (1.0 + max_m)  # slack for the rounding of the bound
-    return np.nonzero(shares)
-
-
-def _disc(xy: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Centre (n, 2) and radius (n,) of a disc holding each history's valid points (the disc
-    around their bounding box)."""
-    # Reductions over a contiguous last axis: numpy is ~5x slower over the middle axis of (n, H, 2).
-    coords = np.ascontiguousarray(xy.transpose(0, 2, 1))
-    w = mask[:, None, :]
-    lo = np.where(w, coords, np.inf).min(axis=2)
-    hi = np.where(w, coords, -np.inf).max(axis=2)
-    with np.errstate(invalid="ignore"):  # inf - inf: a history with no valid point shares no step
-        centre, half = (lo + hi) / 2, (hi - lo) / 2
-    return centre, np.sqrt(np.einsum("nc,nc->n", half, half))
+def _check_histories(track_xy, track_mask, gt_xy, gt_mask) -> None:
+    for name, value in (("track_xy", track_xy), ("gt_xy", gt_xy)):
+        if np.ndim(value) != 3 or np.shape(value)[2] != 2:
+            raise ValueError(f"{name} must have shape (n, H, 2), got {np.shape(value)}")
+    p, g, h = len(track_xy), len(gt_xy), track_xy.shape[1]
+    if gt_xy.shape[1] != h or np.shape(track_mask) != (p, h) or np.shape(gt_mask) != (g, h):
+        raise ValueError(
+            f"histories disagree: track_xy {track_xy.shape}, track_mask {np.shape(track_mask)}, "
+            f"gt_xy {gt_xy.shape}, gt_mask {np.shape(gt_mask)}"
+        )
 
 
 def match(
@@ -175,3 +150,153 @@ def assign(d: np.ndarray, cardinality: str, threshold_m: float = DEFAULT_THRESHO
     gt_index[rows_in[rows[keep]]] = cols_in[cols[keep]]
     distance[rows_in[rows[keep]]] = sub[rows[keep], cols[keep]]
     return Match(gt_index, distance)
+
+
+def match_all(
+    track_xy: np.ndarray,
+    track_mask: np.ndarray,
+    gt_xy: np.ndarray,
+    gt_mask: np.ndarray,
+    threshold_m: float = DEFAULT_THRESHOLD_M,
+) -> dict[str, Match]:
+    """`{strategy: match(..., strategy, threshold_m)}` for all four `STRATEGIES` at once (shapes as in
+    `distances`): both distances in one compiled pass, pairs provably at or beyond the threshold
+    skipped, the many-to-one choice compiled, the one-to-one assignment scipy's."""
+    _check_histories(track_xy, track_mask, gt_xy, gt_mask)
+    by_over = _distance_matrices(
+        np.ascontiguousarray(track_xy, dtype=np.float64),
+        np.ascontiguousarray(track_mask, dtype=np.bool_),
+        np.ascontiguousarray(gt_xy, dtype=np.float64),
+        np.ascontiguousarray(gt_mask, dtype=np.bool_),
+        float(threshold_m),
+    )
+    out = {}
+    for strategy in STRATEGIES:
+        cardinality, over = split_strategy(strategy)
+        d = by_over[0] if over == "t0" else by_over[1]
+        if cardinality == "many_to_one":
+            out[strategy] = Match(*_nearest_below(d, float(threshold_m)))
+        else:
+            out[strategy] = _one_to_one(d, float(threshold_m))
+    return out
+
+
+def _one_to_one(d: np.ndarray, threshold_m: float) -> Match:
+    """`assign(d, "one_to_one", threshold_m)`: the block of tracks and objects with an allowed pair
+    gathered by a compiled loop, then scipy's solver on it, as there."""
+    rows_in, cols_in, cost = _allowed_block(d, threshold_m)
+    gt_index = np.full(d.shape[0], -1, dtype=np.int64)
+    distance = np.full(d.shape[0], np.inf)
+    if rows_in.size:
+        rows, cols = linear_sum_assignment(cost)
+        _keep_allowed(d, threshold_m, rows_in[rows], cols_in[cols], gt_index, distance)
+    return Match(gt_index, distance)
+
+
+@numba.njit(cache=True)
+def _allowed_block(d, threshold):
+    """Rows and columns of `d` with an entry below the threshold, and the cost `assign` gives the
+    solver on that block (forbidden pairs cost more than any set of allowed ones)."""
+    p, g = d.shape
+    row_ok = np.zeros(p, dtype=np.bool_)
+    col_ok = np.zeros(g, dtype=np.bool_)
+    for i in range(p):
+        for j in range(g):
+            if d[i, j] < threshold:
+                row_ok[i] = col_ok[j] = True
+    rows_in, cols_in = np.flatnonzero(row_ok), np.flatnonzero(col_ok)
+    forbidden = threshold * (rows_in.size + cols_in.size + 1)
+    cost = np.empty((rows_in.size, cols_in.size))
+    for a in range(rows_in.size):
+        for b in range(cols_in.size):
+            v = d[rows_in[a], cols_in[b]]
+            cost[a, b] = v if v < threshold else forbidden
+    return rows_in, cols_in, cost
+
+
+@numba.njit(cache=True)
+def _keep_allowed(d, threshold, rows, cols, gt_index, distance):
+    """The solver's pairs that are allowed, into gt_index and distance (in place)."""
+    for k in range(rows.size):
+        v = d[rows[k], cols[k]]
+        if v < threshold:
+            gt_index[rows[k]] = cols[k]
+            distance[rows[k]] = v
+
+
+@numba.njit(cache=True)
+def _distance_matrices(track_xy, track_mask, gt_xy, gt_mask, max_m):
+    """(t0, past) (P, G) distances as `distances` computes them, bit for bit below max_m; a past
+    distance provably >= max_m (discs around the two histories' bounding boxes that far apart) may
+    be inf."""
+    p, h = track_mask.shape
+    g = gt_mask.shape[0]
+    t0 = np.full((p, g), np.inf)
+    past = np.full((p, g), np.inf)
+    tc, tr, tn = _discs(track_xy, track_mask)
+    gc, gr, gn = _discs(gt_xy, gt_mask)
+    step = np.empty(h)
+    slack = max_m + 1e-6 * (1.0 + max_m)  # the rounding of the bound
+    last = h - 1
+    for i in range(p):
+        for j in range(g):
+            if track_mask[i, last] and gt_mask[j, last]:
+                dx = track_xy[i, last, 0] - gt_xy[j, last, 0]
+                dy = track_xy[i, last, 1] - gt_xy[j, last, 1]
+                t0[i, j] = np.sqrt(dx * dx + dy * dy)
+            if tn[i] == 0 or gn[j] == 0:
+                continue
+            cx, cy = tc[i, 0] - gc[j, 0], tc[i, 1] - gc[j, 1]
+            if np.sqrt(cx * cx + cy * cy) - tr[i] - gr[j] >= slack:
+                continue
+            count = 0
+            for k in range(h):
+                if track_mask[i, k] and gt_mask[j, k]:
+                    dx = track_xy[i, k, 0] - gt_xy[j, k, 0]
+                    dy = track_xy[i, k, 1] - gt_xy[j, k, 1]
+                    step[k] = np.sqrt(dx * dx + dy * dy)
+                    count += 1
+                else:
+                    step[k] = 0.0
+            if count:
+                past[i, j] = pairwise_sum(step, 0, h) / count
+    return t0, past
+
+
+@numba.njit(cache=True)
+def _discs(xy, mask):
+    """Centre (n, 2), radius (n,) and valid count (n,) of the disc around each history's bounding box."""
+    n, h = mask.shape
+    centre = np.zeros((n, 2))
+    radius = np.zeros(n)
+    count = np.zeros(n, dtype=np.int64)
+    for i in range(n):
+        lo_x = lo_y = np.inf
+        hi_x = hi_y = -np.inf
+        for k in range(h):
+            if mask[i, k]:
+                count[i] += 1
+                lo_x, hi_x = min(lo_x, xy[i, k, 0]), max(hi_x, xy[i, k, 0])
+                lo_y, hi_y = min(lo_y, xy[i, k, 1]), max(hi_y, xy[i, k, 1])
+        if count[i]:
+            centre[i, 0], centre[i, 1] = (lo_x + hi_x) / 2, (lo_y + hi_y) / 2
+            hx, hy = (hi_x - lo_x) / 2, (hi_y - lo_y) / 2
+            radius[i] = np.sqrt(hx * hx + hy * hy)
+    return centre, radius, count
+
+
+@numba.njit(cache=True)
+def _nearest_below(d, threshold):
+    """Many-to-one: each row's first smallest entry (`np.argmin`), kept when below the threshold."""
+    p, g = d.shape
+    gt_index = np.full(p, -1, dtype=np.int64)
+    distance = np.full(p, np.inf)
+    for i in range(p):
+        best = 0
+        for j in range(1, g):
+            if d[i, j] < d[i, best]:
+                best = j
+        if g and d[i, best] < threshold:
+            gt_index[i] = best
+            distance[i] = d[i, best]
+    return gt_index, distance

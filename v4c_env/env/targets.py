@@ -3,12 +3,13 @@ matching strategy (which ground-truth object each track slot stands for, and tha
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from v4c_env.env.config import FUTURE_10HZ, EnvConfig
 from v4c_env.env.episode import Episode, FrameState
 from v4c_env.geometry import FRAME_STRIDE, city_to_ego
-from v4c_env.matching import STRATEGIES, assign, distances, split_strategy
+from v4c_env.matching import STRATEGIES, match_all
 from v4c_env.scene import FUTURE_STEPS
 
 
@@ -40,26 +41,39 @@ def targets(config: EnvConfig, episode: Episode, state: FrameState) -> dict[str,
     ego_xy, ego_yaw = episode.ego_pose(sweep)
     future = city_to_ego(future, ego_xy, ego_yaw) * future_mask[..., None]
     f10 = city_to_ego(f10, ego_xy, ego_yaw) * f10_mask[..., None]
-    by_distance = {
-        over: distances(state.past_xy, state.history_valid, gt_xy, gt_valid, over, max_m=c.matching_threshold_m)
-        for over in ("t0", "past")
-    }
-    out = {}
-    for strategy in STRATEGIES:
-        cardinality, over = split_strategy(strategy)
-        m = assign(by_distance[over], cardinality, c.matching_threshold_m)
-        t = empty_targets(c.max_tracks)
-        rows = np.flatnonzero(m.matched)
-        g = m.gt_index[rows]
-        t["matched"][rows] = True
-        t["gt_class"][rows] = scene.class_ids[candidates[g]]
-        t["distance"][rows] = m.distance[rows]
-        t["future"][rows] = future[g]
-        t["future_mask"][rows] = future_mask[g]
-        t["future_10hz"][rows] = f10[g]
-        t["future_10hz_mask"][rows] = f10_mask[g]
-        out[strategy] = t
-    return out
+    matches = match_all(state.past_xy, state.history_valid, gt_xy, gt_valid, c.matching_threshold_m)
+    gt_index = np.stack([matches[strategy].gt_index for strategy in STRATEGIES])
+    distance = np.stack([matches[strategy].distance for strategy in STRATEGIES])
+    t = empty_targets(c.max_tracks, len(STRATEGIES))
+    _fill(
+        gt_index,
+        distance,
+        scene.class_ids[candidates].astype(np.int64),
+        future,
+        future_mask,
+        f10,
+        f10_mask,
+        *t.values(),
+    )
+    return {strategy: {name: value[k] for name, value in t.items()} for k, strategy in enumerate(STRATEGIES)}
+
+
+@numba.njit(cache=True)
+def _fill(gt_index, distance, gt_class, future, future_mask, f10, f10_mask, *t):
+    """Each strategy's targets from its (S, n) matches, in place into the arrays of `empty_targets`."""
+    matched, t_class, t_distance, t_future, t_future_mask, t_f10, t_f10_mask = t
+    for k in range(gt_index.shape[0]):
+        for i in range(gt_index.shape[1]):
+            g = gt_index[k, i]
+            if g < 0:
+                continue
+            matched[k, i] = True
+            t_class[k, i] = gt_class[g]
+            t_distance[k, i] = distance[k, i]
+            t_future[k, i] = future[g]
+            t_future_mask[k, i] = future_mask[g]
+            t_f10[k, i] = f10[g]
+            t_f10_mask[k, i] = f10_mask[g]
 
 
 def ground_truth_futures(config: EnvConfig, episode: Episode, sweep: int, objects: np.ndarray):
@@ -79,15 +93,17 @@ def ground_truth_futures(config: EnvConfig, episode: Episode, sweep: int, object
     return future, future_mask, f10, f10_mask
 
 
-def empty_targets(max_tracks: int) -> dict[str, np.ndarray]:
-    """The targets of no match: (max_tracks,) matched bool, gt_class int64 (-1), distance float32 (inf),
-    future (max_tracks, 6, 2) float32 and its mask, future_10hz (max_tracks, 30, 2) and its mask."""
+def empty_targets(max_tracks: int, num_strategies: int) -> dict[str, np.ndarray]:
+    """The targets of no match, for S = num_strategies: (S, max_tracks) matched bool, gt_class int64
+    (-1), distance float32 (inf), future (S, max_tracks, 6, 2) float32 and its mask (S, max_tracks,
+    6), future_10hz (S, max_tracks, 30, 2) and its mask."""
+    s, t = num_strategies, max_tracks
     return {
-        "matched": np.zeros(max_tracks, bool),
-        "gt_class": np.full(max_tracks, -1, np.int64),
-        "distance": np.full(max_tracks, np.inf, np.float32),
-        "future": np.zeros((max_tracks, FUTURE_STEPS, 2), np.float32),
-        "future_mask": np.zeros((max_tracks, FUTURE_STEPS), bool),
-        "future_10hz": np.zeros((max_tracks, FUTURE_10HZ, 2), np.float32),
-        "future_10hz_mask": np.zeros((max_tracks, FUTURE_10HZ), bool),
+        "matched": np.zeros((s, t), bool),
+        "gt_class": np.full((s, t), -1, np.int64),
+        "distance": np.full((s, t), np.inf, np.float32),
+        "future": np.zeros((s, t, FUTURE_STEPS, 2), np.float32),
+        "future_mask": np.zeros((s, t, FUTURE_STEPS), bool),
+        "future_10hz": np.zeros((s, t, FUTURE_10HZ, 2), np.float32),
+        "future_10hz_mask": np.zeros((s, t, FUTURE_10HZ), bool),
     }
