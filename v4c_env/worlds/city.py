@@ -126,24 +126,27 @@ def _length(points: np.ndarray) -> float:
 # tests/worlds/test_city.py holds them to those calls.
 
 
+# Whole-array assignments are written as loops: numba's broadcasting checks would compile its error
+# message formatting, seconds of a first run.
+
+
 @numba.njit(cache=True)
-def _interp_sorted(x, xp, fp):
-    """np.interp(x, xp, fp) for increasing x (a merge instead of numpy's binary searches)."""
-    out = np.empty(x.size)
+def _interp_sorted(x, xp, fp, out, col):
+    """out[:, col] = np.interp(x, xp, fp[:, col]) for increasing x (a merge instead of numpy's
+    binary searches)."""
     j, last = 0, xp.size - 1
     for i in range(x.size):
         while j < last and xp[j + 1] <= x[i]:
             j += 1
         if x[i] < xp[0]:
-            out[i] = fp[0]
+            out[i, col] = fp[0, col]
         elif x[i] > xp[last]:
-            out[i] = fp[last]
+            out[i, col] = fp[last, col]
         elif j == last or xp[j] == x[i]:
-            out[i] = fp[j]
+            out[i, col] = fp[j, col]
         else:
-            slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
-            out[i] = slope * (x[i] - xp[j]) + fp[j]
-    return out
+            slope = (fp[j + 1, col] - fp[j, col]) / (xp[j + 1] - xp[j])
+            out[i, col] = slope * (x[i] - xp[j]) + fp[j, col]
 
 
 @numba.njit(cache=True)
@@ -161,8 +164,8 @@ def _arc_length(points):
 def _resample_at(points, s, target):
     """(K, 2) points at distances `target` along the polyline `points` (P, 2) of arc length s (P,)."""
     out = np.empty((target.size, 2))
-    out[:, 0] = _interp_sorted(target, s, np.ascontiguousarray(points[:, 0]))
-    out[:, 1] = _interp_sorted(target, s, np.ascontiguousarray(points[:, 1]))
+    _interp_sorted(target, s, points, out, 0)
+    _interp_sorted(target, s, points, out, 1)
     return out
 
 
@@ -180,15 +183,19 @@ def _resample(points, num):
 
 @numba.njit(cache=True)
 def _resample_by_spacing(points, spacing):
-    keep = np.ones(points.shape[0], dtype=np.bool_)
-    for i in range(1, points.shape[0]):
+    kept = np.empty(points.shape)  # without the points that repeat the one before
+    m = 0
+    for i in range(points.shape[0]):
         dx, dy = points[i, 0] - points[i - 1, 0], points[i, 1] - points[i - 1, 1]
-        keep[i] = math.sqrt(dx * dx + dy * dy) > 1e-9
-    points = points[keep]
-    if points.shape[0] < 2:
+        if i == 0 or math.sqrt(dx * dx + dy * dy) > 1e-9:
+            kept[m, 0], kept[m, 1] = points[i, 0], points[i, 1]
+            m += 1
+    if m < 2:
         out = np.empty((2, 2))
-        out[0], out[1] = points[0], points[0]
+        for c in range(2):
+            out[0, c], out[1, c] = kept[0, c], kept[0, c]
         return out
+    points = kept[:m]
     s = _arc_length(points)
     n = math.ceil(s[-1] / spacing)
     extra = s[-1] - (n - 1) * spacing > 1e-6
@@ -211,7 +218,9 @@ def _lane_pieces(flat, start, count, n_pieces, num, half_width):
     """Each lane (flat[start[i] : start[i] + count[i]], (P, 2)) cut into n_pieces[i] pieces of about
     equal point counts, each resampled to `num` points: centres, left and right boundaries `half_width`
     to either side, each (sum(n_pieces), num, 2)."""
-    total = n_pieces.sum()
+    total = 0
+    for lane in range(n_pieces.size):
+        total += n_pieces[lane]
     centres = np.empty((total, num, 2))
     lefts = np.empty((total, num, 2))
     rights = np.empty((total, num, 2))
@@ -223,8 +232,8 @@ def _lane_pieces(flat, start, count, n_pieces, num, half_width):
             a = _round_half_even(p * step)
             b = count[lane] - 1 if p + 1 == n_pieces[lane] else _round_half_even((p + 1) * step)
             piece = _resample(points[a : b + 1], num)
-            centres[k] = piece
             for i in range(num):
+                centres[k, i, 0], centres[k, i, 1] = piece[i, 0], piece[i, 1]
                 lo, hi = max(i - 1, 0), min(i + 1, num - 1)
                 # np.gradient: central differences inside, one-sided at the ends.
                 tx = (piece[hi, 0] - piece[lo, 0]) / (2.0 if hi - lo == 2 else 1.0)

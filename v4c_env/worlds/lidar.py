@@ -123,13 +123,23 @@ def _bearing_bins(bearing, half_angle, r):
         last[j] = math.floor((bearing[j] + half_angle[j] + BIN_MARGIN_RAD + np.pi) / width)
         for b in range(first[j], last[j] + 1):
             count[b % NUM_BEARING_BINS + 1] += 1
-    offsets = np.cumsum(count)
+    for b in range(NUM_BEARING_BINS):
+        count[b + 1] += count[b]
+    offsets = count
     members = np.empty(offsets[-1], dtype=np.int64)
     fill = offsets[:-1].copy()
-    for j in np.argsort(r):
+    for j in range(n):
         for b in range(first[j], last[j] + 1):
             members[fill[b % NUM_BEARING_BINS]] = j
             fill[b % NUM_BEARING_BINS] += 1
+    # Nearest first: an insertion sort of each bin by range (bins hold a few objects).
+    for b in range(NUM_BEARING_BINS):
+        for m in range(offsets[b] + 1, offsets[b + 1]):
+            j = members[m]
+            while m > offsets[b] and r[members[m - 1]] > r[j]:
+                members[m] = members[m - 1]
+                m -= 1
+            members[m] = j
     return offsets, members
 
 

@@ -88,15 +88,18 @@ CELL_MARGIN_M = 1.0
 def _cells(xy, cell):
     """A grid over xy (N, 2): origin (2,), shape (nx, ny), and the objects of cell (cx, cy) as
     members[offsets[cx * ny + cy] : offsets[cx * ny + cy + 1]], in increasing order."""
-    x0, y0 = xy[:, 0].min(), xy[:, 1].min()
-    nx = int((xy[:, 0].max() - x0) / cell) + 1
-    ny = int((xy[:, 1].max() - y0) / cell) + 1
+    x0, y0, x1, y1 = xy[0, 0], xy[0, 1], xy[0, 0], xy[0, 1]
+    for j in range(xy.shape[0]):
+        x0, y0, x1, y1 = min(x0, xy[j, 0]), min(y0, xy[j, 1]), max(x1, xy[j, 0]), max(y1, xy[j, 1])
+    nx = int((x1 - x0) / cell) + 1
+    ny = int((y1 - y0) / cell) + 1
     index = np.empty(xy.shape[0], dtype=np.int64)
     offsets = np.zeros(nx * ny + 1, dtype=np.int64)
     for j in range(xy.shape[0]):
         index[j] = int((xy[j, 0] - x0) / cell) * ny + int((xy[j, 1] - y0) / cell)
         offsets[index[j] + 1] += 1
-    offsets = np.cumsum(offsets)
+    for c in range(nx * ny):
+        offsets[c + 1] += offsets[c]
     fill = offsets[:-1].copy()
     members = np.empty(xy.shape[0], dtype=np.int64)
     for j in range(xy.shape[0]):
@@ -121,7 +124,9 @@ def nearest_leaders(rows, xy, yaw, v, size):
     if rows.size == 0:
         return gap, speed
     x0, y0, nx, ny, offsets, members = _cells(xy, CELL_M)
-    widest = size[:, 1].max()
+    widest = 0.0
+    for j in range(size.shape[0]):
+        widest = max(widest, size[j, 1])
     for k in range(rows.size):
         i = rows[k]
         hx, hy = math.cos(yaw[i]), math.sin(yaw[i])
@@ -296,9 +301,14 @@ def obstacle_gaps(
     for k in range(rows.size):
         gap[k] = path_end[rows[k]] - s[rows[k]] + 1.0
     lead_v = np.zeros(rows.size)
-    asking = rows[yields]
-    if asking.size:
-        g_leader, v_leader = nearest_leaders(asking, xy, yaw, v, size)
+    asking = np.empty(rows.size, dtype=np.int64)
+    m = 0
+    for k in range(rows.size):
+        if yields[k]:
+            asking[m] = rows[k]
+            m += 1
+    if m:
+        g_leader, v_leader = nearest_leaders(asking[:m], xy, yaw, v, size)
         m = 0
         for k in range(rows.size):
             if yields[k]:
