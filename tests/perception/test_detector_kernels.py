@@ -167,6 +167,18 @@ def test_ensemble_sweeps_equals_the_numpy_ensembling(seed, n, num_sweeps, radius
             np.testing.assert_array_equal(x, y)
 
 
+def test_ensemble_sweeps_equals_the_numpy_ensembling_on_long_runs():
+    """Hundreds of boxes of one class in a sweep take the x-sorted window instead of the scan."""
+    rng = np.random.default_rng(11)
+    for n, spread in ((600, 10.0), (300, 2.0)):
+        boxes = _boxes(rng, n, spread)
+        scores = np.round(rng.random(n), 2)
+        args = (boxes, np.zeros(n, dtype=np.int16), scores, 1.0, None, rng.integers(0, 2, n), 2)
+        for a, b in zip(ensemble_sweeps(*args), oracle.ensemble_sweeps(*args)):
+            for x, y in zip(a, b):
+                np.testing.assert_array_equal(x, y)
+
+
 def test_ensemble_rejects_negative_class_ids():
     boxes = np.zeros((2, 7))
     boxes[:, 3:6] = 1

@@ -91,20 +91,16 @@ def validate_scene(scene: Scene) -> None:
                 f"scene {scene.scene_id}: Scene.class_ids[{n}] = {int(scene.class_ids[n])} is not a class id "
                 f"0..{NUM_CLASSES - 1} (track {scene.track_ids[n]}, first at {where})"
             )
-    for field, test in (
-        ("boxes", lambda a: ~np.isfinite(a).all(axis=-1)),
-        ("velocities", lambda a: ~np.isfinite(a).all(axis=-1)),
-    ):
-        bad = test(getattr(scene, field)) & valid
-        if bad.any():
-            t, n = (int(v) for v in np.argwhere(bad)[0])
+    # One pass over the boxes finds the first offender of each test.
+    first = kernels.first_invalid(scene.boxes, scene.velocities, scene.visibility, valid)
+    for field, (t, n) in zip(("boxes", "velocities"), first[:2].tolist()):
+        if t >= 0:
             raise ValueError(
                 f"scene {scene.scene_id}: Scene.{field} at sweep {t}, track {n} ({scene.track_ids[n]}) "
                 f"contains NaN or infinity"
             )
-    bad = (scene.boxes[..., 3:6] <= 0).any(axis=-1) & valid
-    if bad.any():
-        t, n = (int(v) for v in np.argwhere(bad)[0])
+    t, n = first[2].tolist()
+    if t >= 0:
         raise ValueError(
             f"scene {scene.scene_id}: Scene.boxes at sweep {t}, track {n} ({scene.track_ids[n]}) has a "
             f"non-positive size {scene.boxes[t, n, 3:6].tolist()}"
@@ -116,8 +112,8 @@ def validate_scene(scene: Scene) -> None:
             raise ValueError(
                 f"scene {scene.scene_id}: Scene.{field} at sweep {int(np.flatnonzero(bad)[0])} contains NaN or infinity"
             )
-    if (scene.visibility[valid] < 0).any():
-        t, n = (int(v) for v in np.argwhere((scene.visibility < 0) & valid)[0])
+    t, n = first[3].tolist()
+    if t >= 0:
         raise ValueError(f"scene {scene.scene_id}: Scene.visibility at sweep {t}, track {n} is negative")
 
 
@@ -549,15 +545,18 @@ def _clutter_objects(
     cls = np.searchsorted(CLUTTER_CLASS_CDF, class_u, side="right")
     size = CLASS_MEAN_SIZE_BY_ID[cls] * np.exp(log_size)
     ego = np.concatenate([xy_ego, (size[:, 2:3] / 2.0) - 0.3], axis=1)
-    # Into the city frame with one product per birth sweep: BLAS's rounding depends on the shapes
-    # of the product, and these keep the calibrated numbers.
+    # Into the city frame with one (k, 3) @ (3, 3) product per birth sweep of k births: BLAS's
+    # rounding depends on the shapes of the product, and these keep the calibrated numbers. The
+    # sweeps with k births are stacked into one matmul, which numpy evaluates as one such product
+    # per sweep.
+    starts = np.flatnonzero(np.r_[True, sweep[1:] != sweep[:-1]])
+    counts = np.diff(np.r_[starts, len(sweep)])
     xyz = np.empty_like(ego)
-    ends = np.flatnonzero(np.r_[sweep[1:] != sweep[:-1], True]) + 1
-    start = 0
-    for end in ends.tolist():
-        t = sweep[start]
-        xyz[start:end] = ego[start:end] @ scene.ego_rotation[t].T + scene.ego_translation[t]
-        start = end
+    for k in np.unique(counts).tolist():
+        first = starts[counts == k]
+        rows = first[:, None] + np.arange(k)
+        t = sweep[first]
+        xyz[rows] = ego[rows] @ scene.ego_rotation[t].transpose(0, 2, 1) + scene.ego_translation[t][:, None, :]
     boxes = np.concatenate([xyz, size, yaw[:, None]], axis=1)
     return boxes, cls, config.clutter_score_logit + 0.7 * logit_noise
 

@@ -58,6 +58,38 @@ def markov(u, p_on, p_off):
 
 
 @numba.njit(cache=True)
+def first_invalid(boxes, velocities, visibility, valid):
+    """(4, 2) int64: the first valid (sweep, track), in row-major order, whose box has a NaN or
+    infinity, whose velocity has one, whose box has a size <= 0, whose visibility is negative;
+    (-1, -1) where there is none. boxes (T, N, 7), velocities (T, N, D), visibility and valid (T, N)."""
+    found = np.full((4, 2), -1, dtype=np.int64)
+    T, N = valid.shape
+    for t in range(T):
+        for n in range(N):
+            if not valid[t, n]:
+                continue
+            bad = (
+                not _finite(boxes[t, n]),
+                not _finite(velocities[t, n]),
+                boxes[t, n, 3] <= 0 or boxes[t, n, 4] <= 0 or boxes[t, n, 5] <= 0,
+                visibility[t, n] < 0,
+            )
+            for check in range(4):
+                if bad[check] and found[check, 0] == -1:
+                    found[check, 0] = t
+                    found[check, 1] = n
+    return found
+
+
+@numba.njit(cache=True)
+def _finite(values):
+    for v in values:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
 def ego_frame(boxes, ego_translation, ego_rotation, valid):
     """Per sweep and track: the centre in the ego frame (T, N, 3), city_R_ego^T (c - t), and the
     2-D distance to the ego (T, N), 0 where not `valid` (padding rows hold the city origin)."""
@@ -165,28 +197,17 @@ def greedy_merge(order, run_starts, boxes, sin_yaw, cos_yaw, scores, radius):
         xy[a, 0] = boxes[order[a], 0]
         xy[a, 1] = boxes[order[a], 1]
     owner = np.full(n, -1, dtype=np.int64)
-    window = radius * (1.0 + 1e-12) + 1e-12
     for r in range(run_starts.size - 1):
         lo, hi = run_starts[r], run_starts[r + 1]
-        by_x = lo + np.argsort(xy[lo:hi, 0])
-        position = np.empty(hi - lo, dtype=np.int64)
-        for p in range(hi - lo):
-            position[by_x[p] - lo] = p
-        for a in range(lo, hi):
-            if owner[a] != -1:
-                continue
-            owner[a] = a
-            p = position[a - lo]
-            for step in (-1, 1):
-                q = p + step
-                while 0 <= q < hi - lo and abs(xy[by_x[q], 0] - xy[a, 0]) <= window:
-                    b = by_x[q]
-                    if owner[b] == -1:
-                        dx = xy[a, 0] - xy[b, 0]
-                        dy = xy[a, 1] - xy[b, 1]
-                        if np.sqrt(dx * dx + dy * dy) < radius:
+        if hi - lo <= _SHORT_RUN:
+            for a in range(lo, hi):
+                if owner[a] == -1:
+                    owner[a] = a
+                    for b in range(a + 1, hi):
+                        if owner[b] == -1 and _closer(xy, a, b, radius):
                             owner[b] = a
-                    q += step
+        else:
+            _merge_long_run(xy, owner, lo, hi, radius)
     slot = np.full(n, -1, dtype=np.int64)
     m = 0
     for a in range(n):
@@ -210,6 +231,41 @@ def greedy_merge(order, run_starts, boxes, sin_yaw, cos_yaw, scores, radius):
         sin_sum[k] += w * sin_yaw[row]
         cos_sum[k] += w * cos_yaw[row]
     return ref_rows, total, merged, sin_sum, cos_sum
+
+
+# Runs up to this long are merged by testing every later box; longer ones through an x-sorted window.
+_SHORT_RUN = 48
+
+
+@numba.njit(cache=True)
+def _closer(xy, a, b, radius):
+    dx = xy[a, 0] - xy[b, 0]
+    dy = xy[a, 1] - xy[b, 1]
+    return np.sqrt(dx * dx + dy * dy) < radius
+
+
+@numba.njit(cache=True)
+def _merge_long_run(xy, owner, lo, hi, radius):
+    """`greedy_merge`'s pass over the ranked boxes lo..hi-1 of one run, each reference scanning
+    the boxes within `radius` of its x in the run sorted by x."""
+    by_x = lo + np.argsort(xy[lo:hi, 0])
+    position = np.empty(hi - lo, dtype=np.int64)
+    for p in range(hi - lo):
+        position[by_x[p] - lo] = p
+    # The x window only prunes; the exact test decides.
+    window = radius * (1.0 + 1e-12) + 1e-12
+    for a in range(lo, hi):
+        if owner[a] != -1:
+            continue
+        owner[a] = a
+        p = position[a - lo]
+        for step in (-1, 1):
+            q = p + step
+            while 0 <= q < hi - lo and abs(xy[by_x[q], 0] - xy[a, 0]) <= window:
+                b = by_x[q]
+                if owner[b] == -1 and _closer(xy, a, b, radius):
+                    owner[b] = a
+                q += step
 
 
 @numba.njit(cache=True)
