@@ -22,11 +22,42 @@ def test_wrap_angle_range_and_identity_in_range():
     assert G.wrap_angle(np.zeros((2, 0))).shape == (2, 0)
 
 
+def _numpy_wrap(angle):
+    """The rule as numpy calls: the oracle of the compiled wrap."""
+    angle = np.asarray(angle, dtype=np.float64)
+    wrapped = (angle + np.pi) % G.TWO_PI - np.pi
+    wrapped = np.where(wrapped >= np.pi, wrapped - G.TWO_PI, wrapped)
+    return np.where((angle >= -np.pi) & (angle < np.pi), angle, wrapped)
+
+
+def test_compiled_wrap_is_the_numpy_rule_bit_for_bit():
+    rng = np.random.default_rng(3)
+    edges = [math.pi, -math.pi, np.nextafter(math.pi, 0), np.nextafter(-math.pi, -4), 3 * math.pi, -3 * math.pi]
+    edges += [G.TWO_PI, -G.TWO_PI, 0.0, -0.0, 1e300, -1e300, np.inf, -np.inf, np.nan, 5e-324]
+    values = np.concatenate([rng.uniform(-50, 50, 20000), rng.normal(0, 1e6, 2000), edges])
+    with np.errstate(invalid="ignore"):
+        expected = _numpy_wrap(values)
+    got = G.wrap_angle(values)
+    np.testing.assert_array_equal(got, expected)
+    assert np.array_equal(np.signbit(got), np.signbit(expected))
+    assert G.wrap_scalar(values[5]) == expected[5]
+    # Shapes, layouts and scalars are kept; the result is a new array.
+    grid = values[:600].reshape(20, 30)
+    np.testing.assert_array_equal(G.wrap_angle(grid.T), expected[:600].reshape(20, 30).T)
+    np.testing.assert_array_equal(G.wrap_angle(grid[:, ::3]), expected[:600].reshape(20, 30)[:, ::3])
+    assert G.wrap_angle(7.0).shape == () and G.wrap_angle(7.0) == _numpy_wrap(7.0)
+    assert G.wrap_angle(grid) is not grid
+
+
 def test_rotations_and_frame_transforms_invert():
     yaw = np.array([0.3, -2.0])
     r2 = G.rotation_2d(yaw)
     r3 = G.rotation_z(yaw)
     np.testing.assert_allclose(r3[..., :2, :2], r2)
+    for one in (0.3, np.float32(0.3), np.float64(-2.0)):  # a scalar's matrix is the stacked one's
+        single = G.rotation_2d(one)
+        assert single.dtype == G.rotation_2d(np.array([one])).dtype
+        np.testing.assert_array_equal(single, G.rotation_2d(np.array([one]))[0])
     np.testing.assert_allclose(G.yaw_of(r3), yaw)
     np.testing.assert_allclose(r2 @ np.array([1.0, 0.0]), np.stack([np.cos(yaw), np.sin(yaw)], -1))
     pts = np.random.default_rng(1).normal(size=(4, 3, 2)) * 20

@@ -1,13 +1,16 @@
 """The bottom layer: angles, rotations, frame transforms, box corners and the sensor rates.
 
-Imports nothing of the project, so every other module can use it. Conventions: the city and ego
-frames are right-handed with z up; the ego frame has x forward and y left; a yaw is the angle of a
-box's length axis from the frame's x axis, counter-clockwise. Boxes are (..., 7) x, y, z (centre),
-length, width, height, yaw.
+Imports nothing of the project (numpy and numba only), so every other module can use it.
+Conventions: the city and ego frames are right-handed with z up; the ego frame has x forward and y
+left; a yaw is the angle of a box's length axis from the frame's x axis, counter-clockwise. Boxes
+are (..., 7) x, y, z (centre), length, width, height, yaw.
 """
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 SWEEP_HZ = 10  # LiDAR sweeps (and ground-truth annotations) per second
@@ -20,21 +23,42 @@ TWO_PI = 2.0 * np.pi
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
-    """Angles wrapped to [-pi, pi), shape kept, float64.
+    """Angles wrapped to [-pi, pi), shape kept, float64 (a new array: never the input itself).
 
     An angle already in [-pi, pi) is returned bit-identical, so wrapping twice (or wrapping a
     difference that is already small) never drifts; `(a + pi) % 2pi - pi` alone moves in-range
-    values by an ulp and can return pi itself for a value just below -pi.
+    values by an ulp and can return pi itself for a value just below -pi. One compiled loop
+    (`wrap_scalar`, the rule for kernels too): a chain of numpy calls costs ~10x more on the small
+    arrays the tracker wraps.
     """
-    angle = np.asarray(angle, dtype=np.float64)
-    wrapped = (angle + np.pi) % TWO_PI - np.pi
-    wrapped = np.where(wrapped >= np.pi, wrapped - TWO_PI, wrapped)
-    return np.where((angle >= -np.pi) & (angle < np.pi), angle, wrapped)
+    out = np.array(angle, dtype=np.float64, order="C")
+    _wrap_in_place(out.reshape(-1))
+    return out
+
+
+@numba.njit(cache=True)
+def wrap_scalar(angle):
+    """One angle wrapped to [-pi, pi), the rule of `wrap_angle`; compiled, callable from kernels.
+
+    The float % is Python's (numpy's np.remainder): fmod, moved into the divisor's sign.
+    """
+    if -math.pi <= angle < math.pi:
+        return angle
+    wrapped = (angle + math.pi) % TWO_PI - math.pi
+    return wrapped - TWO_PI if wrapped >= math.pi else wrapped
+
+
+@numba.njit(cache=True)
+def _wrap_in_place(flat):
+    for i in range(flat.size):
+        flat[i] = wrap_scalar(flat[i])
 
 
 def rotation_2d(yaw: np.ndarray | float) -> np.ndarray:
     """(..., 2, 2) rotations by `yaw` of shape (...): R @ v turns v counter-clockwise."""
     c, s = np.cos(yaw), np.sin(yaw)
+    if np.ndim(yaw) == 0:  # one pose per frame transform: spare the stacking
+        return np.array([[c, -s], [s, c]])
     return np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
 
 
