@@ -86,7 +86,8 @@ def test_map_lanes_equal_the_numpy_pieces(seed):
 def test_lane_pieces_on_awkward_lanes_equal_numpy():
     rng = np.random.default_rng(9)
     lanes = [_random_polyline(rng, n) for n in (2, 3, 9, 60, 301)]
-    lanes.append(np.column_stack([np.arange(41.0), np.zeros(41)]))  # cuts at exact halves
+    for n in (42, 44):  # two pieces of 20.5 and 21.5 points: cuts at exact halves, rounded to even
+        lanes.append(np.column_stack([np.arange(float(n)), np.zeros(n)]))
     lanes_of = [Lane(p, False) for p in lanes]
     city = City(np.zeros((1, 2)), np.ones(1), [], lanes_of, [], [], [], [], np.zeros((0, 4)), np.zeros((0, 3)), [])
     scene_map = city.scene_map()
