@@ -85,8 +85,7 @@ class BatchedBackend:
             np.empty((m, 3)),
             np.empty(m, dtype=np.int64),
         )
-        # One layout for the compiled call (any other would compile it again).
-        detections = (np.ascontiguousarray(boxes), np.ascontiguousarray(class_ids), np.ascontiguousarray(scores))
+        detections = (boxes, class_ids, scores)  # C-contiguous (tracks.check_detections): one compiled layout
         config, tables, slots = self._kernel_config, self.tables, self.slots
         live, next_id, num_fills = kernels.step(tables, slots, n, self.next_id, sweep, detections, config, out, fills)
         if live < 0:  # a nearly aligned pair: its IoU from the vertex kernel (rare)

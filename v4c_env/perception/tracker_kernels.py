@@ -8,8 +8,8 @@ then the free rows, so that a death moves one index instead of the track's histo
   covariance's non-zero entries (PD, PXV, PVX, below), the sum of the matched scores (SCORE), the
   last output box in box order (LAST_BOX, where a gap fill starts).
 - `k` (cap, 5) int64: ID, CLS, TSU (sweeps since the last update), HITS, LAST_SWEEP.
-- `past` (cap, history, 7) float64 ring of output boxes (column sweep % history), 0 where not
-  valid, and `flags` (cap, history) int8 of VALID and INTERPOLATED bits.
+- `past` (cap, history, 7) float64 ring of output boxes (column sweep % history), and `flags`
+  (cap, history) int8 of its VALID and INTERPOLATED bits (a box whose flags are 0 is stale).
 
 The Kalman filter: P0, Q and R are diagonal and F only adds each velocity onto its position, so P
 stays zero outside its diagonal and the three (position, velocity) 2 x 2 blocks: PD (10) is its
@@ -150,6 +150,19 @@ def predicted_boxes(f, rows):
 
 
 @numba.njit(cache=True)
+def _scan(px, py, pr, x, y, reach, lo, hi, found):
+    """Positions q in lo..hi-1 with (px, py) within pr + reach[q] of (x[q], y[q]), into found;
+    returns their count."""
+    count = 0
+    for q in range(lo, hi):
+        dx, dy, rr = px - x[q], py - y[q], pr + reach[q]
+        if dx * dx + dy * dy <= rr * rr:
+            found[count] = q
+            count += 1
+    return count
+
+
+@numba.njit(cache=True)
 def same_class_pairs(det_xy, det_reach, det_cls, trk_xy, trk_reach, trk_cls):
     """The (detection, track) pairs of the same class within reach (|xy_d - xy_t| <= reach_d +
     reach_t, as dx^2 + dy^2 <= reach^2 in float64), in row-major order.
@@ -173,23 +186,20 @@ def same_class_pairs(det_xy, det_reach, det_cls, trk_xy, trk_reach, trk_cls):
         q = fill[trk_cls[t]]
         fill[trk_cls[t]] += 1
         bucket[q], x[q], y[q], reach[q] = t, trk_xy[t, 0], trk_xy[t, 1], trk_reach[t]
-    count = 0
-    for d in range(m):  # first pass: count, so that the second needs no growing arrays
-        px, py, pr = det_xy[d, 0], det_xy[d, 1], det_reach[d]
-        for q in range(start[det_cls[d]], start[det_cls[d] + 1]):
-            dx, dy, rr = px - x[q], py - y[q], pr + reach[q]
-            count += dx * dx + dy * dy <= rr * rr
-    det_index = np.empty(count, dtype=np.int64)
-    trk_index = np.empty(count, dtype=np.int64)
+    found = np.empty(n, dtype=np.int64)
+    det_index = np.empty(4 * m + 16, dtype=np.int64)
+    trk_index = np.empty(det_index.size, dtype=np.int64)
     p = 0
     for d in range(m):
-        px, py, pr = det_xy[d, 0], det_xy[d, 1], det_reach[d]
-        for q in range(start[det_cls[d]], start[det_cls[d] + 1]):
-            dx, dy, rr = px - x[q], py - y[q], pr + reach[q]
-            if dx * dx + dy * dy <= rr * rr:
-                det_index[p], trk_index[p] = d, bucket[q]
-                p += 1
-    return det_index, trk_index
+        c = det_cls[d]
+        count = _scan(det_xy[d, 0], det_xy[d, 1], det_reach[d], x, y, reach, start[c], start[c + 1], found)
+        if p + count > det_index.size:  # grown here, not in the scan: it keeps the scan tight
+            det_index = np.concatenate((det_index, np.empty(p + count, dtype=np.int64)))
+            trk_index = np.concatenate((trk_index, np.empty(p + count, dtype=np.int64)))
+        for j in range(count):
+            det_index[p], trk_index[p] = d, bucket[found[j]]
+            p += 1
+    return det_index[:p].copy(), trk_index[:p].copy()
 
 
 @numba.njit(cache=True)
@@ -265,20 +275,20 @@ def _fill_gaps(f, k, past, flags, matched, gap, new_boxes, sweep, max_gap, sweep
             fill_k[count, FILL_HITS] = k[i, HITS]
             if back < history:  # the oldest fills may have left the history ring
                 col = (sweep - back) % history
-                past[i, col, :] = fill_f[count, FILL_BOX : FILL_BOX + 7]
+                for b in range(7):
+                    past[i, col, b] = fill_f[count, FILL_BOX + b]
                 flags[i, col] = VALID | INTERPOLATED
             count += 1
     return count
 
 
 @numba.njit(cache=True)
-def _age(f, k, past, flags, rows, col):
+def _age(f, k, flags, rows, col):
     """Predict the tracks `rows`, one more sweep since their update, ring column `col` emptied."""
     predict(f, rows)
     for i in rows:
         k[i, TSU] += 1
         flags[i, col] = 0
-        past[i, col, :] = 0.0  # `past` is 0 wherever `flags` is not valid
 
 
 @numba.njit(cache=True)
@@ -335,28 +345,32 @@ def _end_lost(k, slots, n, max_age):
 
 
 @numba.njit(cache=True)
-def _start(tables, i, track_id, box, class_id, score, sweep):
-    """Row i becomes a new track: the box (yaw wrapped), velocity 0, P = P0."""
+def _start(tables, i, track_id, detections, d, sweep):
+    """Row i becomes a new track of detection d: its box (yaw wrapped), velocity 0, P = P0."""
     f, k, past, flags = tables
-    col = sweep % past.shape[1]
-    f[i] = 0.0
+    boxes, class_ids, scores = detections
+    history = past.shape[1]
+    col = sweep % history
+    for c in range(FLOAT_WIDTH):
+        f[i, c] = 0.0
     for b in range(7):
-        f[i, LAST_BOX + b] = box[b]
-    f[i, LAST_BOX + 6] = wrap(box[6])
+        f[i, LAST_BOX + b] = boxes[d, b]
+    f[i, LAST_BOX + 6] = wrap(boxes[d, 6])
     for s in range(7):
         f[i, X + s] = f[i, LAST_BOX + BOX_TO_STATE[s]]
         f[i, PD + s] = P0_OBSERVED
     for v in range(7, 10):
         f[i, PD + v] = P0_VELOCITY
-    f[i, SCORE] = score
+    f[i, SCORE] = scores[d]
     k[i, ID] = track_id
-    k[i, CLS] = class_id
+    k[i, CLS] = class_ids[d]
     k[i, TSU] = 0
     k[i, HITS] = 1
     k[i, LAST_SWEEP] = sweep
-    past[i] = 0.0
-    flags[i] = 0
-    past[i, col, :] = f[i, LAST_BOX : LAST_BOX + 7]
+    for s in range(history):
+        flags[i, s] = 0
+    for b in range(7):
+        past[i, col, b] = f[i, LAST_BOX + b]
     flags[i, col] = VALID
 
 
@@ -371,7 +385,8 @@ def _output(tables, rows, sweep, sweep_hz, out):
         if k[i, TSU] != 0:
             continue
         ids[o] = k[i, ID]
-        boxes[o] = past[i, col]
+        for b in range(7):
+            boxes[o, b] = past[i, col, b]
         class_ids[o] = k[i, CLS]
         scores[o] = f[i, SCORE] / k[i, HITS]
         for a in range(3):
@@ -405,7 +420,7 @@ def advance(tables, slots, n, next_id, sweep, detections, pairs, config, out, fi
     det_index, trk_index, iou = pairs
     iou_threshold, max_age, _, sweep_hz = config
     rows = slots[:n]
-    _age(f, k, past, flags, rows, sweep % past.shape[1])
+    _age(f, k, flags, rows, sweep % past.shape[1])
     det_of_track = np.full(n, -1, dtype=np.int64)
     det_matched = np.zeros(boxes.shape[0], dtype=np.bool_)
     for e in greedy_by_score(iou, det_index, trk_index, iou_threshold):
@@ -415,7 +430,7 @@ def advance(tables, slots, n, next_id, sweep, detections, pairs, config, out, fi
     live = _end_lost(k, slots, n, max_age)
     for d in range(boxes.shape[0]):
         if not det_matched[d]:
-            _start(tables, slots[live], next_id, boxes[d], class_ids[d], scores[d], sweep)
+            _start(tables, slots[live], next_id, detections, d, sweep)
             live += 1
             next_id += 1
     _output(tables, slots[:live], sweep, sweep_hz, out)
@@ -459,7 +474,8 @@ def gather_history(k, past, flags, rows, track_ids, sweep, boxes, valid, interpo
         class_ids[q] = k[i, CLS]
         for j in range(horizon):
             c = (sweep - horizon + 1 + j) % history
-            boxes[q, j] = past[i, c]
             valid[q, j] = flags[i, c] != 0
             interpolated[q, j] = flags[i, c] > VALID  # flags are 0, VALID or VALID | INTERPOLATED
+            for b in range(7):
+                boxes[q, j, b] = past[i, c, b] if valid[q, j] else 0.0  # 0 where not valid
     return -1

@@ -238,7 +238,8 @@ class GapFills:
 
 
 def check_detections(detections: Detections, sweep: int, last_timestamp: int | None) -> tuple:
-    """Checked (boxes (m, 7), class_ids (m,), scores (m,), timestamp) of one sweep's detections.
+    """Checked (boxes (m, 7) float64, class_ids (m,) int16, scores (m,) float64, timestamp) of one
+    sweep's detections, the arrays C-contiguous.
 
     Detections validates itself on construction, but its arrays stay writable, and the tracker must
     not silently track NaN; every error names the field and the sweep.
@@ -272,7 +273,7 @@ def check_detections(detections: Detections, sweep: int, last_timestamp: int | N
             f"{where}: class_ids has shape {class_ids.shape} and dtype {class_ids.dtype}, expected ({m},) integers"
         )
     if m == 0 or _values_valid(boxes, class_ids, scores, NUM_CLASSES):
-        return boxes, class_ids.astype(np.int16), scores, timestamp
+        return np.ascontiguousarray(boxes), class_ids.astype(np.int16), np.ascontiguousarray(scores), timestamp
     # Something is wrong: find it and name it.
     if not np.isfinite(boxes).all():
         rows = np.nonzero(~np.isfinite(boxes).all(axis=1))[0]
