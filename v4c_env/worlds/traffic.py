@@ -1,6 +1,7 @@
-"""Kernels of the synthetic world's traffic: curve speed limits along paths and the nearest leader
-of each vehicle. Plain loops compiled by numba; tests/worlds/test_traffic.py holds them to numpy
-versions of the same equations."""
+"""Kernels of the synthetic world's traffic: curve speed limits along paths, the nearest leader of
+each vehicle, signals and waits, and one sweep of the simulation (poses, obstacle gaps, the
+Intelligent Driver Model). Plain loops compiled by numba; tests/worlds/test_traffic.py holds them
+to numpy versions of the same equations."""
 
 from __future__ import annotations
 
@@ -287,10 +288,10 @@ def place_agents(t, s, v, followers, paths, standing, static_pose, jitter, noise
 def obstacle_gaps(
     t, dt, rows, yields, s, v, v0, size, path_end, paths, history, signals, stops, holds, pointers, waited
 ):
-    """The IDM inputs of every path follower `rows` (R,) at sweep `t` (`dt` s apart): the gap to its nearest
-    obstacle (a leader if it `yields` (R,) bool, a red stop line, a wait, or the end of its route
-    `path_end` (N,) metres), the obstacle's speed, and its speed over its desired speed (its own,
-    capped by the curve limit at its position, at least 0.5 m/s).
+    """The IDM inputs of every path follower `rows` (R,) at sweep `t` (`dt` s apart): the gap to
+    its nearest obstacle (a leader if it `yields` (R,) bool, a red stop line, a wait, or the end of
+    its route `path_end` (N,) metres), the obstacle's speed, and its speed over its desired speed
+    (its own, capped by the curve limit at its position, at least 0.5 m/s).
 
     `signals` is (offset, cycle), the others are as in `place_agents` and `wait_gaps`, whose
     pointers and waited times are updated. Returns gap, lead_v and ratio, each (R,) float64.
