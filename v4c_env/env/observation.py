@@ -7,18 +7,20 @@ into the observation dict (shapes in `observation_space`).
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from gymnasium import spaces
 
 from v4c_env.env.config import FEATURES, MAP_TYPES, EnvConfig
 from v4c_env.env.episode import Episode, FrameState, MapArrays
-from v4c_env.geometry import SWEEP_HZ, city_to_ego, norm2, wrap_angle
+from v4c_env.geometry import SWEEP_HZ, city_to_ego, norm2, wrap_scalar
 from v4c_env.perception.tracker import SweepTracks, Tracker
 from v4c_env.taxonomy import NUM_CLASSES
 
 POSITION_BOUND_M = 1.0e4
 # The AV2 ego vehicle (a Ford Fusion): length, width, height in metres, for the ego's features.
 EGO_SIZE_M = (4.9, 1.9, 1.7)
+_SWEEP_HZ = float(SWEEP_HZ)  # a float constant for the compiled features
 
 
 def observation_space(config: EnvConfig) -> spaces.Dict:
@@ -111,32 +113,70 @@ def map_near(config: EnvConfig, arrays: MapArrays, ego_xy: np.ndarray, ego_yaw: 
     out_points = np.zeros((c.max_map_polylines, c.map_points, 2), np.float32)
     out_mask = np.zeros((c.max_map_polylines, c.map_points), np.int8)
     out_type = np.zeros(c.max_map_polylines, np.int64)
-    points = arrays.points
-    if len(points):
-        maybe = np.flatnonzero(norm2(arrays.centre - ego_xy) - arrays.radius < c.map_radius_m)
-        off = points[maybe] - ego_xy
-        dist = np.einsum("mpc,mpc->mp", off, off).min(axis=1)  # squared: one sqrt-free pass
-        keep = dist < c.map_radius_m**2
-        near = maybe[keep][np.argsort(dist[keep], kind="stable")][: c.max_map_polylines]
+    if len(arrays.points):
+        near = _nearest_polylines(
+            arrays.points, arrays.centre, arrays.radius, float(ego_xy[0]), float(ego_xy[1]), float(c.map_radius_m)
+        )[: c.max_map_polylines]
         k = len(near)
-        out_points[:k] = city_to_ego(points[near], ego_xy, ego_yaw)
+        out_points[:k] = city_to_ego(arrays.points[near], ego_xy, ego_yaw)
         out_mask[:k] = arrays.mask[near]
         out_type[:k] = arrays.types[near]
     return {"map": out_points, "map_mask": out_mask, "map_type": out_type}
 
 
+@numba.njit(cache=True)
+def _nearest_polylines(points, centre, radius, ego_x, ego_y, radius_m):
+    """Indices of the polylines (M, P, 2) with a point closer than radius_m to the ego, nearest
+    first (squared distance of the nearest point; ties in index order). A polyline whose disc
+    (centre, radius) lies beyond radius_m is skipped without looking at its points."""
+    m, p = points.shape[0], points.shape[1]
+    limit = radius_m**2
+    skip = radius_m + 1e-6 * (1.0 + radius_m)  # slack for the rounding of the disc
+    found = np.empty(m, dtype=np.int64)
+    dist = np.empty(m)
+    n = 0
+    for i in range(m):
+        cx, cy = centre[i, 0] - ego_x, centre[i, 1] - ego_y
+        if np.sqrt(cx * cx + cy * cy) - radius[i] >= skip:
+            continue
+        best = np.inf
+        for k in range(p):
+            dx, dy = points[i, k, 0] - ego_x, points[i, k, 1] - ego_y
+            best = min(best, dx * dx + dy * dy)
+        if best < limit:
+            found[n] = i
+            dist[n] = best
+            n += 1
+    return found[:n][np.argsort(dist[:n], kind="mergesort")]
+
+
 def features(boxes: np.ndarray, valid: np.ndarray, ego_xy: np.ndarray, ego_yaw: float) -> np.ndarray:
     """(n, h, 8) float32 FEATURES from (n, h, 7) city-frame boxes and (n, h) validity; velocity by
     backward differences at 10 Hz (0 where the previous step is missing); 0 where not valid."""
-    out = np.empty(boxes.shape[:2] + (len(FEATURES),))
-    xy = out[..., :2]
-    xy[...] = city_to_ego(boxes[..., :2], ego_xy, ego_yaw)
-    out[..., 2] = wrap_angle(boxes[..., 6] - ego_yaw)
-    out[:, 0, 3:5] = 0.0
-    velocity = out[:, 1:, 3:5]
-    velocity[...] = (xy[:, 1:] - xy[:, :-1]) * float(SWEEP_HZ)
-    velocity[~(valid[:, 1:] & valid[:, :-1])] = 0.0
-    out[..., 5:8] = boxes[..., 3:6]
-    out[~valid] = 0.0
-    np.clip(out, -POSITION_BOUND_M, POSITION_BOUND_M, out=out)
-    return out.astype(np.float32)
+    xy = city_to_ego(boxes[..., :2], ego_xy, ego_yaw)
+    return _features(np.ascontiguousarray(boxes, dtype=np.float64), valid, xy, float(ego_yaw))
+
+
+@numba.njit(cache=True)
+def _features(boxes, valid, xy, ego_yaw):
+    """`features` from the ego-frame centres xy (n, h, 2), computed per step."""
+    n, h = valid.shape
+    out = np.zeros((n, h, 8), dtype=np.float32)
+    bound = POSITION_BOUND_M
+    for i in range(n):
+        for k in range(h):
+            if not valid[i, k]:
+                continue
+            row = (
+                xy[i, k, 0],
+                xy[i, k, 1],
+                wrap_scalar(boxes[i, k, 6] - ego_yaw),
+                (xy[i, k, 0] - xy[i, k - 1, 0]) * _SWEEP_HZ if k > 0 and valid[i, k - 1] else 0.0,
+                (xy[i, k, 1] - xy[i, k - 1, 1]) * _SWEEP_HZ if k > 0 and valid[i, k - 1] else 0.0,
+                boxes[i, k, 3],
+                boxes[i, k, 4],
+                boxes[i, k, 5],
+            )
+            for f in range(8):
+                out[i, k, f] = min(max(row[f], -bound), bound)
+    return out
