@@ -7,12 +7,14 @@ and `observe` (observation.py), `frame_info` (targets.py), `check_action` and `f
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import gymnasium as gym
 import numpy as np
 
 from v4c_env.env.actions import action_space, check_action, concatenate, frame_predictions, official
 from v4c_env.env.config import EnvConfig
-from v4c_env.env.episode import Episode, FrameState, MapArrays
+from v4c_env.env.episode import Episode, FrameState, MapArrays, SceneTruth
 from v4c_env.env.observation import frame_state, observation_space, observe
 from v4c_env.env.targets import frame_info
 from v4c_env.env.view import FrameView, frame_view
@@ -131,6 +133,7 @@ class V4CForecastEnv(gym.Env):
         self._tracker = Tracker(TrackerConfig(history=self.config.history_steps))
         self._episode: Episode | None = None
         self._map: MapArrays | None = None  # the last episode's map, reused by the next on the same map
+        self._truths: OrderedDict[int, SceneTruth] = OrderedDict()  # by scene index, the last scene_cache
         self._state: FrameState | None = None  # the frame of the last observation returned
         self._answered: tuple[FrameState, PredictionArrays] | None = None  # the last step's frame, forecasts
         self._predictions: list[PredictionArrays] = []  # index = episode frame
@@ -196,7 +199,7 @@ class V4CForecastEnv(gym.Env):
         perception_rng = np.random.default_rng(self.np_random.integers(2**63))
         self._episode = None  # a scene whose perception fails leaves no half-built episode behind
         detections = detect_scene(scene, self._perception, perception_rng)
-        episode = Episode.build(scene, detections, self.config, self._map)
+        episode = Episode.build(scene, detections, self.config, self._truth(int(index), scene))
         self._episode, self._map = episode, episode.map
         self._predictions = []
         self._answered = None
@@ -204,6 +207,17 @@ class V4CForecastEnv(gym.Env):
         tracks = self._tracker.step(episode.detections[0])
         self._state = frame_state(self.config, episode, self._tracker, tracks, frame=0, sweep=0)
         return observe(self.config, episode, self._state), frame_info(self.config, episode, self._state)
+
+    def _truth(self, index: int, scene: Scene) -> SceneTruth:
+        """Scene `index`'s truth, from the cache when this very scene was played recently."""
+        truth = self._truths.get(index)
+        if truth is None or truth.scene is not scene:
+            truth = SceneTruth.of(scene, self.config, self._map)
+        self._truths[index] = truth
+        self._truths.move_to_end(index)
+        while len(self._truths) > max(1, self.config.scene_cache):
+            self._truths.popitem(last=False)
+        return truth
 
     def step(self, action):
         if self._episode is None:

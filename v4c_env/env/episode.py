@@ -1,8 +1,10 @@
 """The frozen data of an episode and of one of its frames.
 
-`Episode` is built once at reset: the scene, its detections, the protocol frames, the ground truth
-the metric takes (the episode's and each frame's), the track-major ground truth padded so that a
-step's past and future windows are plain slices, and the scene's map resampled for the observation.
+`Episode` is built once at reset: the scene, its detections and the scene's `SceneTruth` (the
+protocol frames, the ground truth the metric takes, the episode's and each frame's, the track-major
+ground truth padded so that a step's past and future windows are plain slices, and the scene's map
+resampled for the observation). The truth does not depend on the perception, so it is built once per
+scene and shared by the episodes on it.
 `FrameState` is built at every step from the tracker's output: which tracks fill the slots, and
 their past. Observation, targets and forecasts are functions of these two (observation.py,
 targets.py, actions.py); nothing else carries state between them.
@@ -55,11 +57,12 @@ class MapArrays:
 
 
 @dataclass(frozen=True)
-class Episode:
-    """Everything about the current episode that does not change while it runs.
+class SceneTruth:
+    """What an episode takes from its scene alone, whatever the perception: built once per scene and
+    reused by every episode on it (the env keeps the last `scene_cache` of them).
 
     Attributes:
-        scene: the ground truth; detections: num_sweeps Detections (the perception's output).
+        scene: the scene it is the truth of.
         frames: the protocol's 2 Hz frames; last_frame: the last one with ground-truth futures.
         ground_truth: the episode's GroundTruthAgents; frame_ground_truth: each frame's, 0..last_frame.
         gt_xy: (N, history_steps - 1 + num_sweeps + FUTURE_10HZ, 2) float64 and gt_valid (same, bool):
@@ -69,7 +72,6 @@ class Episode:
     """
 
     scene: Scene
-    detections: tuple[Detections, ...]
     frames: ForecastFrames
     last_frame: int
     ground_truth: GroundTruthAgents
@@ -79,8 +81,8 @@ class Episode:
     map: MapArrays | None
 
     @staticmethod
-    def build(scene: Scene, detections, config: EnvConfig, map_cache: MapArrays | None = None) -> Episode:
-        """The episode of `scene`; `map_cache` (a previous episode's map) is reused when it is this map."""
+    def of(scene: Scene, config: EnvConfig, map_cache: MapArrays | None = None) -> SceneTruth:
+        """The truth of `scene`; `map_cache` (another scene's map) is reused when it is this map."""
         frames = forecast_frames(scene)
         has_future = frames.num_future.any(axis=1)
         last_frame = int(np.flatnonzero(has_future)[-1]) if has_future.any() else 0
@@ -108,7 +110,56 @@ class Episode:
         gt_xy[:, pad : pad + t] = np.where(scene.valid[..., None], scene.boxes[..., :2], 0.0).transpose(1, 0, 2)
         gt_valid[:, pad : pad + t] = scene.valid.T
         gt_xy.flags.writeable = gt_valid.flags.writeable = False
-        return Episode(scene, tuple(detections), frames, last_frame, ground_truth, frame_gt, gt_xy, gt_valid, scene_map)
+        return SceneTruth(scene, frames, last_frame, ground_truth, frame_gt, gt_xy, gt_valid, scene_map)
+
+
+@dataclass(frozen=True)
+class Episode:
+    """Everything about the current episode that does not change while it runs: the scene, its
+    detections (the perception's output, num_sweeps Detections) and the scene's `SceneTruth`, whose
+    fields it also offers by name (`frames`, `last_frame`, `ground_truth`, `frame_ground_truth`,
+    `gt_xy`, `gt_valid`, `map`)."""
+
+    scene: Scene
+    detections: tuple[Detections, ...]
+    truth: SceneTruth
+
+    @staticmethod
+    def build(scene: Scene, detections, config: EnvConfig, truth: SceneTruth | None = None) -> Episode:
+        """The episode of `scene` seen through `detections`; `truth` is the scene's, built when not given."""
+        if truth is None:
+            truth = SceneTruth.of(scene, config)
+        elif truth.scene is not scene:
+            raise ValueError(f"the truth given is scene {truth.scene.scene_id}'s, not scene {scene.scene_id}'s")
+        return Episode(scene, tuple(detections), truth)
+
+    @property
+    def frames(self) -> ForecastFrames:
+        return self.truth.frames
+
+    @property
+    def last_frame(self) -> int:
+        return self.truth.last_frame
+
+    @property
+    def ground_truth(self) -> GroundTruthAgents:
+        return self.truth.ground_truth
+
+    @property
+    def frame_ground_truth(self) -> tuple[GroundTruthAgents, ...]:
+        return self.truth.frame_ground_truth
+
+    @property
+    def gt_xy(self) -> np.ndarray:
+        return self.truth.gt_xy
+
+    @property
+    def gt_valid(self) -> np.ndarray:
+        return self.truth.gt_valid
+
+    @property
+    def map(self) -> MapArrays | None:
+        return self.truth.map
 
     def ego_pose(self, sweep: int) -> tuple[np.ndarray, float]:
         """The ego's (2,) city position and yaw at `sweep`."""
