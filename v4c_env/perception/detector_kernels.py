@@ -170,14 +170,8 @@ def rank_boxes(sweep, class_ids, scores, num_classes, num_sweeps):
         lo, hi = start[key], start[key + 1]
         if hi == lo:
             continue
-        # ... and a stable insertion sort by decreasing score within it (runs are short).
-        for a in range(lo + 1, hi):
-            row = order[a]
-            b = a
-            while b > lo and scores[order[b - 1]] < scores[row]:
-                order[b] = order[b - 1]
-                b -= 1
-            order[b] = row
+        # ... and a stable sort by decreasing score within it.
+        _sort_by_decreasing_score(order, lo, hi, scores)
         runs.append(hi)
     return order, np.array(runs, dtype=np.int64)
 
@@ -233,6 +227,23 @@ def greedy_merge(order, run_starts, boxes, sin_yaw, cos_yaw, scores, radius):
     return ref_rows, total, merged, sin_sum, cos_sum
 
 
+@numba.njit(cache=True)
+def _sort_by_decreasing_score(index, lo, hi, scores):
+    """Stable in-place sort of index[lo:hi] by decreasing scores[index]: insertion for the short
+    slices (runs of a class, a sweep's few classes), a merge sort for long ones."""
+    if hi - lo > 64:
+        part = index[lo:hi].copy()
+        index[lo:hi] = part[np.argsort(-scores[part], kind="mergesort")]
+        return
+    for a in range(lo + 1, hi):
+        k = index[a]
+        b = a
+        while b > lo and scores[index[b - 1]] < scores[k]:
+            index[b] = index[b - 1]
+            b -= 1
+        index[b] = k
+
+
 # Runs up to this long are merged by testing every later box; longer ones through an x-sorted window.
 _SHORT_RUN = 48
 
@@ -277,14 +288,11 @@ def order_by_score(ref_rows, sweep, scores, num_sweeps):
     for k in range(m):
         ends[sweep[ref_rows[k]]] += 1
     ends = np.cumsum(ends)
-    final = np.empty(m, dtype=np.int64)
+    final = np.arange(m)
     lo = 0
     for t in range(num_sweeps):
         hi = ends[t]
-        neg = np.empty(hi - lo)
-        for k in range(lo, hi):
-            neg[k - lo] = -scores[ref_rows[k]]
-        final[lo:hi] = lo + np.argsort(neg, kind="mergesort")
+        _sort_by_decreasing_score(final, lo, hi, scores[ref_rows])
         lo = hi
     return final, ends
 
