@@ -835,3 +835,22 @@ def test_cli_make_ground_truth(av2_mini_dir, tmp_path, capsys):
     assert set(F.GT_FRAME_KEYS) <= set(frame) and "seq_id" in frame
     assert frame["translation_m"].shape[1] == 3 and frame["ego_translation_m"].shape == frame["translation_m"].shape
     assert main(["make-ground-truth", "--av2", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+
+
+def test_headline_means_are_numpys_nanmean():
+    import warnings
+
+    rng = np.random.default_rng(4)
+    for share in (0.0, 0.3, 0.9, 1.0):
+        cells = rng.random((3, 3, 26)) * rng.choice([1.0, 50.0], size=(3, 3, 26))
+        cells[rng.random(cells.shape) < share] = np.nan
+        result = F.ForecastingResult(
+            map_f=cells[0], ade=cells[1], fde=cells[2], ap=np.zeros((3, 26, 4)), num_gt=np.zeros((3, 26), np.int64)
+        )
+        got = F.headline_metrics(result)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            expected = [np.nanmean(cells[0]), np.nanmean(cells[0][PROFILES.index("non-linear")])]
+            expected += [np.nanmean(cells[1]), np.nanmean(cells[2])]
+        for value, ref in zip(got.values(), expected):
+            assert (math.isnan(value) and math.isnan(ref)) or value == ref

@@ -308,4 +308,10 @@ def headline_metrics(result: ForecastingResult) -> dict:
 
 
 def _nanmean(x: np.ndarray) -> float:
-    return float(np.nanmean(x)) if not np.isnan(x).all() else float("nan")
+    """`np.nanmean(x)` of a float64 array, bit for bit (NaN, without a warning, when all are NaN):
+    the same sum over the array with its NaNs as zeros, divided by the count, in 4 calls not 20."""
+    nan = np.isnan(x)
+    count = nan.size - np.count_nonzero(nan)
+    if count == 0:
+        return float("nan")
+    return float(np.add.reduce(np.where(nan, 0.0, x), axis=None) / count)

@@ -39,7 +39,7 @@ from v4c_env.metrics.forecasting_arrays import (
     PredictionArrays,
     norm2,
 )
-from v4c_env.metrics.forecasting_kernels import score_cells
+from v4c_env.metrics.forecasting_kernels import pair_errors, score_cells
 from v4c_env.taxonomy import MEAN_SPEED_BY_ID, NUM_CLASSES
 
 _RECALL_POINTS = np.linspace(0, 1, NUM_RECALL_SAMPLES)
@@ -288,7 +288,6 @@ def _scored_predictions(
 def _pair_errors(p: _Agents, g: _Agents, ep, eg, top_k: int, compat: str):
     """ADE and FDE over the ground truth's n steps of each candidate pair, with its chosen mode."""
     num_p, k_max = p.scores.shape
-    n_e = g.num_future[eg]
     if top_k == 1:
         modes = p.top_mode[:, None]
         mode_ok = np.ones((num_p, 1), dtype=bool)
@@ -300,19 +299,7 @@ def _pair_errors(p: _Agents, g: _Agents, ep, eg, top_k: int, compat: str):
         modes = np.argsort(-p.scores, axis=1, kind="stable")[:, :kc]
         mode_ok = np.arange(kc)[None, :] < p.num_modes[:, None]
     err = norm2(g.future[eg][:, None] - p.traj[ep[:, None], modes[ep]])  # (E, Kc, 6)
-    total = err[..., 0]
-    for step in range(1, FUTURE_STEPS):
-        total = total + np.where(step < n_e[:, None], err[..., step], 0.0)
-    ade_modes = total / n_e[:, None]
-    fde_modes = err[np.arange(len(eg)), :, n_e - 1]
-    if top_k == 1:
-        return ade_modes[:, 0], fde_modes[:, 0]
-    masked = np.where(mode_ok[ep], ade_modes, np.inf)
-    choice = np.argmin(masked, axis=1)
-    e_ade = masked[np.arange(len(eg)), choice]
-    # The official loop keeps no mode when every ADE is infinite (overflow): a miss, FDE inf.
-    e_fde = np.where(np.isinf(e_ade), np.inf, fde_modes[np.arange(len(eg)), choice])
-    return e_ade, e_fde
+    return pair_errors(err, g.num_future[eg], np.ascontiguousarray(mode_ok[ep]), top_k != 1)
 
 
 def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m, compat, where):

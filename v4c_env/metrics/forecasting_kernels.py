@@ -53,6 +53,39 @@ def interp(x, xp, fp, n, right, out):
         out[i] = value
 
 
+@numba.njit(cache=True, error_model="numpy")
+def pair_errors(err, num_future, mode_ok, best_of):
+    """ADE and FDE of each candidate pair over the ground truth's n steps.
+
+    Args:
+        err: (E, Kc, 6) float64 distances of each pair's modes to the ground truth at each step.
+        num_future: (E,) int64 n, 1..6; mode_ok: (E, Kc) bool, the modes that exist.
+        best_of: take the mode of least ADE (top_k > 1; no mode when every ADE is infinite, as the
+            official loop: a miss with FDE inf); else the one mode given.
+
+    Returns:
+        e_ade, e_fde: (E,) float64. The ADE is summed step by step as the official np.mean of the
+        n errors (the padding adds exact zeros).
+    """
+    num_e, num_k, num_steps = err.shape
+    e_ade = np.empty(num_e)
+    e_fde = np.empty(num_e)
+    for e in range(num_e):
+        n = num_future[e]
+        best, best_ade = 0, np.inf
+        for k in range(num_k):
+            total = err[e, k, 0]
+            for step in range(1, num_steps):
+                total = total + (err[e, k, step] if step < n else 0.0)
+            ade = total / n if mode_ok[e, k] else np.inf
+            if k == 0 or ade < best_ade:  # np.argmin: the first least
+                best, best_ade = k, ade
+        e_ade[e] = best_ade
+        fde = err[e, best, n - 1]
+        e_fde[e] = np.inf if best_of and np.isinf(best_ade) else fde
+    return e_ade, e_fde
+
+
 @numba.njit(cache=True)
 def greedy_cohorts(order, edge_start, eg, ed, g_profile, num_g, thresholds, num_profiles):
     """The official greedy matching of every (threshold, profile) cohort.
