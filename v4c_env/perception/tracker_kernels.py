@@ -28,6 +28,7 @@ import numba
 import numpy as np
 
 from v4c_env.assignment import greedy_by_score
+from v4c_env.geometry import wrap_scalar
 from v4c_env.perception.boxes import INSIDE_EPS, iou_3d_from_area, pair_bev_intersection
 
 Q_OBSERVED = 1.0  # process noise of x, y, z, theta, l, w, h
@@ -51,15 +52,6 @@ FILL_BOX, FILL_SCORE, FILL_VELOCITY = 0, 7, 8
 FILL_FLOAT_WIDTH = 11
 FILL_SWEEP, FILL_ID, FILL_CLS, FILL_HITS = range(4)
 FILL_INT_WIDTH = 4
-
-
-@numba.njit(cache=True)
-def wrap(angle):
-    """An angle in [-pi, pi), the rule of `geometry.wrap_angle`: unchanged when already inside."""
-    if -math.pi <= angle < math.pi:
-        return angle
-    wrapped = (angle + math.pi) % (2.0 * math.pi) - math.pi
-    return wrapped - 2.0 * math.pi if wrapped >= math.pi else wrapped
 
 
 @numba.njit(cache=True)
@@ -92,11 +84,11 @@ def update(f, i, z):
     update. With H = [I7 | 0] and a diagonal S = P_obs + R, the gain has one entry per observed row
     (kd) and one per velocity row (kv); the covariance follows filterpy's Joseph form with R = I.
     """
-    obs = wrap(z[3])
+    obs = wrap_scalar(z[3])
     pred = f[i, X + 3]
     diff = abs(obs - pred)
     if math.pi / 2 < diff < 3 * math.pi / 2:
-        pred = wrap(pred + math.pi)
+        pred = wrap_scalar(pred + math.pi)
     if abs(obs - pred) >= 3 * math.pi / 2:
         pred += 2 * math.pi if obs > 0 else -2 * math.pi
     f[i, X + 3] = pred
@@ -121,7 +113,7 @@ def update(f, i, z):
             f[i, PXV + d] = (m_xx * nkv + m_xv) + kd * kv
         f[i, X + d] += kd * y
         f[i, PD + d] = m_xx * a + kd * kd
-    f[i, X + 3] = wrap(f[i, X + 3])
+    f[i, X + 3] = wrap_scalar(f[i, X + 3])
 
 
 def dense_covariance(f: np.ndarray) -> np.ndarray:
@@ -262,10 +254,10 @@ def _fill_gaps(f, k, past, flags, matched, gap, new_boxes, sweep, max_gap, sweep
                 start = f[i, LAST_BOX + b]
                 fill_f[count, FILL_BOX + b] = start + fraction * (new_boxes[q, b] - start)
             start_yaw = f[i, LAST_BOX + 6]
-            turn = wrap(new_boxes[q, 6] - start_yaw)
+            turn = wrap_scalar(new_boxes[q, 6] - start_yaw)
             if abs(turn) > math.pi / 2:
-                turn = wrap(turn + math.pi)
-            fill_f[count, FILL_BOX + 6] = wrap(start_yaw + fraction * turn)
+                turn = wrap_scalar(turn + math.pi)
+            fill_f[count, FILL_BOX + 6] = wrap_scalar(start_yaw + fraction * turn)
             fill_f[count, FILL_SCORE] = f[i, SCORE] / k[i, HITS]
             for a in range(3):  # tracks.fill_velocity
                 fill_f[count, FILL_VELOCITY + a] = (new_boxes[q, a] - f[i, LAST_BOX + a]) / steps * sweep_hz
@@ -355,7 +347,7 @@ def _start(tables, i, track_id, detections, d, sweep):
         f[i, c] = 0.0
     for b in range(7):
         f[i, LAST_BOX + b] = boxes[d, b]
-    f[i, LAST_BOX + 6] = wrap(boxes[d, 6])
+    f[i, LAST_BOX + 6] = wrap_scalar(boxes[d, 6])
     for s in range(7):
         f[i, X + s] = f[i, LAST_BOX + BOX_TO_STATE[s]]
         f[i, PD + s] = P0_OBSERVED
