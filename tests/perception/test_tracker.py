@@ -386,6 +386,27 @@ def test_history_shapes_and_errors():
     assert out.track_ids.tolist() == [0]
 
 
+@pytest.mark.parametrize("backend", ["batched", "filterpy"])
+def test_history_of_unknown_ids_raises(backend):
+    tracker = Tracker(backend=backend)
+    tracker.step(dets(0, [car(0, 0), car(30, 0)], CAR))
+    with pytest.raises(ValueError, match=r"track_ids \[7\] are not live"):
+        tracker.history(track_ids=[1, 7])
+
+
+def test_a_track_in_a_reused_row_has_no_past_of_the_ended_one():
+    tracker = Tracker()
+    for t in range(6):
+        tracker.step(dets(t, [car(t, 0)], CAR))
+    for t in range(6, 9):  # missed for max_age sweeps: track 0 ends, its row is free
+        tracker.step(dets(t, [], CAR))
+    out = tracker.step(dets(9, [car(50, 0)], CAR))
+    assert out.track_ids.tolist() == [1]
+    h = tracker.history()
+    assert h.valid[0].tolist() == [False] * 20 + [True]
+    assert (h.boxes[0, :20] == 0).all() and h.boxes[0, 20, 0] == 50
+
+
 # -- bad input ---------------------------------------------------------------------------------------
 
 
