@@ -99,7 +99,7 @@ def test_ar1_equals_the_plain_recursion(seed, num_steps, width, rho):
         want[0] = eps[0]
     for t in range(1, num_steps):
         want[t] = np.sqrt(1.0 - rho * rho) * eps[t] + rho * want[t - 1]
-    np.testing.assert_array_equal(kernels.ar1(eps, rho), want)
+    np.testing.assert_array_equal(kernels.ar1(eps.copy(), rho), want)
 
 
 @settings(max_examples=40, deadline=None)

@@ -22,17 +22,13 @@ import numpy as np
 
 @numba.njit(cache=True)
 def ar1(eps, rho):
-    """(T, M) stationary unit-variance AR(1) processes along axis 0 from innovations `eps` (T, M)."""
-    out = np.empty_like(eps)
-    if eps.shape[0] == 0:
-        return out
+    """(T, M) stationary unit-variance AR(1) processes along axis 0, written over their
+    innovations `eps` (T, M), which it returns."""
     scale = np.sqrt(1.0 - rho * rho)
-    for m in range(eps.shape[1]):
-        out[0, m] = eps[0, m]
     for t in range(1, eps.shape[0]):
         for m in range(eps.shape[1]):
-            out[t, m] = scale * eps[t, m] + rho * out[t - 1, m]
-    return out
+            eps[t, m] = scale * eps[t, m] + rho * eps[t - 1, m]
+    return eps
 
 
 @numba.njit(cache=True)
