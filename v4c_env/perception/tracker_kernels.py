@@ -195,6 +195,18 @@ def same_class_pairs(det_xy, det_reach, det_cls, trk_xy, trk_reach, trk_cls):
 
 
 @numba.njit(cache=True)
+def _box_terms(boxes, class_ids):
+    """(class ids as int64, reach, cos yaw, sin yaw), (m,) each, of boxes (m, 7)."""
+    m = boxes.shape[0]
+    cls, reach, cos, sin = np.empty(m, dtype=np.int64), np.empty(m), np.empty(m), np.empty(m)
+    for d in range(m):
+        cls[d] = class_ids[d]
+        reach[d] = 0.5 * math.hypot(boxes[d, 3], boxes[d, 4]) + INSIDE_EPS
+        cos[d], sin[d] = math.cos(boxes[d, 6]), math.sin(boxes[d, 6])
+    return cls, reach, cos, sin
+
+
+@numba.njit(cache=True)
 def candidates(f, k, rows, boxes, class_ids):
     """The same-class (detection, track) pairs whose footprints' circumscribed circles meet, in
     row-major order, and their 3-D IoU with the tracks' predicted boxes.
@@ -214,15 +226,13 @@ def candidates(f, k, rows, boxes, class_ids):
     if m == 0 or n == 0:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty.copy(), np.zeros(0), np.zeros(0, dtype=np.bool_), trk
-    det_cls = class_ids.astype(np.int64)
+    # Reach: the footprint's circumradius plus the margin of boxes.overlapping_pairs.
+    det_cls, det_reach, det_cos, det_sin = _box_terms(boxes, class_ids)
     trk_cls = np.empty(n, dtype=np.int64)
     for r in range(n):
         trk_cls[r] = k[rows[r], CLS]
-    det_reach = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4]) + INSIDE_EPS
-    trk_reach = 0.5 * np.hypot(trk[:, 3], trk[:, 4]) + INSIDE_EPS
+    _, trk_reach, trk_cos, trk_sin = _box_terms(trk, trk_cls)
     di, ti = same_class_pairs(boxes[:, :2], det_reach, det_cls, trk[:, :2], trk_reach, trk_cls)
-    det_cos, det_sin = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-    trk_cos, trk_sin = np.cos(trk[:, 6]), np.sin(trk[:, 6])
     iou = np.empty(di.size)
     nearly_aligned = np.empty(di.size, dtype=np.bool_)
     for p in range(di.size):
@@ -291,12 +301,18 @@ def _update_matched(tables, rows, det_of_track, sweep, detections, config, fill_
     boxes, _, scores = detections
     _, _, max_gap, sweep_hz = config
     col = sweep % past.shape[1]
-    matched = rows[det_of_track >= 0]  # in id order, so the gap fills come out sorted
-    gap = np.empty(matched.size, dtype=np.int64)
-    new_boxes = np.empty((matched.size, 7))
+    matched = np.empty(rows.size, dtype=np.int64)  # in id order, so the gap fills come out sorted
+    det_of_matched = np.empty(rows.size, dtype=np.int64)
+    count = 0
+    for r in range(rows.size):
+        if det_of_track[r] >= 0:
+            matched[count], det_of_matched[count] = rows[r], det_of_track[r]
+            count += 1
+    matched = matched[:count]
+    gap = np.empty(count, dtype=np.int64)
+    new_boxes = np.empty((count, 7))
     z = np.empty(7)
-    det_of_matched = det_of_track[det_of_track >= 0]
-    for q in range(matched.size):
+    for q in range(count):
         i = matched[q]
         d = det_of_matched[q]
         for s in range(7):
