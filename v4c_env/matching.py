@@ -183,35 +183,43 @@ def match_all(
 
 def _one_to_one(d: np.ndarray, threshold_m: float) -> Match:
     """`assign(d, "one_to_one", threshold_m)`: the block of tracks and objects with an allowed pair
-    gathered by a compiled loop, then scipy's solver on it, as there."""
-    rows_in, cols_in, cost = _allowed_block(d, threshold_m)
+    gathered by a compiled loop, then scipy's solver on it, as there. When no track or object has
+    two allowed pairs, those pairs are the one optimum and the solver is not needed."""
+    rows_in, cols_in, cost, disjoint = _allowed_block(d, threshold_m)
     gt_index = np.full(d.shape[0], -1, dtype=np.int64)
     distance = np.full(d.shape[0], np.inf)
-    if rows_in.size:
+    if disjoint:
+        rows, cols = np.nonzero(cost < threshold_m)
+    elif rows_in.size:
         rows, cols = linear_sum_assignment(cost)
-        _keep_allowed(d, threshold_m, rows_in[rows], cols_in[cols], gt_index, distance)
+    else:
+        return Match(gt_index, distance)
+    _keep_allowed(d, threshold_m, rows_in[rows], cols_in[cols], gt_index, distance)
     return Match(gt_index, distance)
 
 
 @numba.njit(cache=True)
 def _allowed_block(d, threshold):
-    """Rows and columns of `d` with an entry below the threshold, and the cost `assign` gives the
-    solver on that block (forbidden pairs cost more than any set of allowed ones)."""
+    """Rows and columns of `d` with an entry below the threshold, the cost `assign` gives the
+    solver on that block (forbidden pairs cost more than any set of allowed ones), and whether
+    every row and column of it has exactly one allowed entry."""
     p, g = d.shape
-    row_ok = np.zeros(p, dtype=np.bool_)
-    col_ok = np.zeros(g, dtype=np.bool_)
+    row_count = np.zeros(p, dtype=np.int64)
+    col_count = np.zeros(g, dtype=np.int64)
     for i in range(p):
         for j in range(g):
             if d[i, j] < threshold:
-                row_ok[i] = col_ok[j] = True
-    rows_in, cols_in = np.flatnonzero(row_ok), np.flatnonzero(col_ok)
+                row_count[i] += 1
+                col_count[j] += 1
+    rows_in, cols_in = np.flatnonzero(row_count), np.flatnonzero(col_count)
+    disjoint = rows_in.size > 0 and row_count.max() == 1 and col_count.max() == 1
     forbidden = threshold * (rows_in.size + cols_in.size + 1)
     cost = np.empty((rows_in.size, cols_in.size))
     for a in range(rows_in.size):
         for b in range(cols_in.size):
             v = d[rows_in[a], cols_in[b]]
             cost[a, b] = v if v < threshold else forbidden
-    return rows_in, cols_in, cost
+    return rows_in, cols_in, cost, disjoint
 
 
 @numba.njit(cache=True)
@@ -227,16 +235,17 @@ def _keep_allowed(d, threshold, rows, cols, gt_index, distance):
 @numba.njit(cache=True)
 def _distance_matrices(track_xy, track_mask, gt_xy, gt_mask, max_m):
     """(t0, past) (P, G) distances as `distances` computes them, bit for bit below max_m; a past
-    distance provably >= max_m (discs around the two histories' bounding boxes that far apart) may
-    be inf."""
+    distance provably >= max_m may be inf: the bounding boxes of the two histories that far apart
+    (every shared step is), or the distances of the first shared steps already summing to max_m
+    times their number (the rest only adds)."""
     p, h = track_mask.shape
     g = gt_mask.shape[0]
     t0 = np.full((p, g), np.inf)
     past = np.full((p, g), np.inf)
-    tc, tr, tn = _discs(track_xy, track_mask)
-    gc, gr, gn = _discs(gt_xy, gt_mask)
+    t_box = _bounding_boxes(track_xy, track_mask)
+    g_box = _bounding_boxes(gt_xy, gt_mask)
     step = np.empty(h)
-    slack = max_m + 1e-6 * (1.0 + max_m)  # the rounding of the bound
+    bound = max_m * (1.0 + 1e-6) + 1e-6  # slack for the rounding of the bounds
     last = h - 1
     for i in range(p):
         for j in range(g):
@@ -244,45 +253,47 @@ def _distance_matrices(track_xy, track_mask, gt_xy, gt_mask, max_m):
                 dx = track_xy[i, last, 0] - gt_xy[j, last, 0]
                 dy = track_xy[i, last, 1] - gt_xy[j, last, 1]
                 t0[i, j] = np.sqrt(dx * dx + dy * dy)
-            if tn[i] == 0 or gn[j] == 0:
-                continue
-            cx, cy = tc[i, 0] - gc[j, 0], tc[i, 1] - gc[j, 1]
-            if np.sqrt(cx * cx + cy * cy) - tr[i] - gr[j] >= slack:
+            gap_x = max(0.0, t_box[i, 0] - g_box[j, 2], g_box[j, 0] - t_box[i, 2])
+            gap_y = max(0.0, t_box[i, 1] - g_box[j, 3], g_box[j, 1] - t_box[i, 3])
+            if gap_x * gap_x + gap_y * gap_y >= bound * bound:  # also a history without a step (inf)
                 continue
             count = 0
+            for k in range(h):
+                count += track_mask[i, k] and gt_mask[j, k]
+            if count == 0:
+                continue
+            far = bound * count
+            running = 0.0
             for k in range(h):
                 if track_mask[i, k] and gt_mask[j, k]:
                     dx = track_xy[i, k, 0] - gt_xy[j, k, 0]
                     dy = track_xy[i, k, 1] - gt_xy[j, k, 1]
                     step[k] = np.sqrt(dx * dx + dy * dy)
-                    count += 1
+                    running += step[k]
+                    if running >= far:
+                        break
                 else:
                     step[k] = 0.0
-            if count:
+            else:
                 past[i, j] = pairwise_sum(step, 0, h) / count
     return t0, past
 
 
 @numba.njit(cache=True)
-def _discs(xy, mask):
-    """Centre (n, 2), radius (n,) and valid count (n,) of the disc around each history's bounding box."""
+def _bounding_boxes(xy, mask):
+    """(n, 4) lo_x, lo_y, hi_x, hi_y of each history's valid points (inf, inf, -inf, -inf if none)."""
     n, h = mask.shape
-    centre = np.zeros((n, 2))
-    radius = np.zeros(n)
-    count = np.zeros(n, dtype=np.int64)
+    box = np.empty((n, 4))
     for i in range(n):
-        lo_x = lo_y = np.inf
-        hi_x = hi_y = -np.inf
+        box[i, 0] = box[i, 1] = np.inf
+        box[i, 2] = box[i, 3] = -np.inf
         for k in range(h):
             if mask[i, k]:
-                count[i] += 1
-                lo_x, hi_x = min(lo_x, xy[i, k, 0]), max(hi_x, xy[i, k, 0])
-                lo_y, hi_y = min(lo_y, xy[i, k, 1]), max(hi_y, xy[i, k, 1])
-        if count[i]:
-            centre[i, 0], centre[i, 1] = (lo_x + hi_x) / 2, (lo_y + hi_y) / 2
-            hx, hy = (hi_x - lo_x) / 2, (hi_y - lo_y) / 2
-            radius[i] = np.sqrt(hx * hx + hy * hy)
-    return centre, radius, count
+                box[i, 0] = min(box[i, 0], xy[i, k, 0])
+                box[i, 1] = min(box[i, 1], xy[i, k, 1])
+                box[i, 2] = max(box[i, 2], xy[i, k, 0])
+                box[i, 3] = max(box[i, 3], xy[i, k, 1])
+    return box
 
 
 @numba.njit(cache=True)

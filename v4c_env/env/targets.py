@@ -86,7 +86,7 @@ def ground_truth_futures(config: EnvConfig, episode: Episode, sweep: int, object
     """
     f = sweep // FRAME_STRIDE
     future = episode.frames.future_xy[f, objects]
-    future_mask = episode.frames.future_mask[f, objects]
+    future_mask = np.arange(FUTURE_STEPS) < episode.frames.num_future[f, objects, None]  # frames.future_mask of them
     later = slice(sweep + config.history_steps, sweep + config.history_steps + FUTURE_10HZ)
     f10 = episode.gt_xy[objects, later]
     f10_mask = np.logical_and.accumulate(episode.gt_valid[objects, later], axis=1)
