@@ -30,12 +30,12 @@ import numpy as np
 from v4c_env.assignment import greedy_by_score
 from v4c_env.geometry import wrap_scalar
 from v4c_env.perception.boxes import INSIDE_EPS, iou_3d_from_area, pair_bev_intersection
+from v4c_env.perception.tracks import BOX_TO_STATE, P0, STATE_TO_BOX, Q, R
 
-Q_OBSERVED = 1.0  # process noise of x, y, z, theta, l, w, h
-Q_VELOCITY = 0.01
-R_OBSERVED = 1.0
-P0_OBSERVED = 10.0  # initial variance of x, y, z, theta, l, w, h
-P0_VELOCITY = 10000.0
+# The model's diagonals (tracks.P0, Q, R), one value for the observed rows and one for the velocities.
+Q_OBSERVED, Q_VELOCITY = float(Q[0, 0]), float(Q[7, 7])
+R_OBSERVED = float(R[0, 0])
+P0_OBSERVED, P0_VELOCITY = float(P0[0, 0]), float(P0[7, 7])
 
 # Float table columns: state, covariance diagonal, P[pos, vel], P[vel, pos], score sum, last box.
 X, PD, PXV, PVX, SCORE, LAST_BOX = 0, 10, 20, 23, 26, 27
@@ -44,9 +44,6 @@ FLOAT_WIDTH = 34
 ID, CLS, TSU, HITS, LAST_SWEEP = range(5)
 INT_WIDTH = 5
 VALID, INTERPOLATED = 1, 2  # bits of the history flags
-# Box order (x, y, z, l, w, h, yaw) -> state order (x, y, z, theta, l, w, h), and back.
-BOX_TO_STATE = (0, 1, 2, 6, 3, 4, 5)
-STATE_TO_BOX = (0, 1, 2, 4, 5, 6, 3)
 # Gap fill columns: float (box 7, score, velocity 3), int (sweep, id, class, hits).
 FILL_BOX, FILL_SCORE, FILL_VELOCITY = 0, 7, 8
 FILL_FLOAT_WIDTH = 11
