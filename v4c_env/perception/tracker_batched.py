@@ -1,6 +1,6 @@
-"""The tracker's compiled backend: every live track in the tables of `tracker_kernels` (one row
-per track, in id order), and one compiled call per sweep (`tracker_kernels.step`: predict,
-association, update, gap fills, deaths, births, output).
+"""The tracker's compiled backend: every track a row of the tables of `tracker_kernels` (`slots`
+lists the live ones in id order), and one compiled call per sweep (`tracker_kernels.step`:
+predict, association, update, gap fills, deaths, births, output).
 
 Per-class association and one greedy pass over all same-class pairs are the same thing, since
 classes never compete for a detection. The filterpy reference (`tracker_reference.py`) gives the
