@@ -49,6 +49,35 @@ def test_compiled_wrap_is_the_numpy_rule_bit_for_bit():
     assert G.wrap_angle(grid) is not grid
 
 
+def test_compiled_frame_transforms_are_numpys_matmul():
+    """Within one ulp anywhere; bit for bit where numpy's matmul uses FMA (BLAS on a current CPU),
+    which the probe below detects."""
+    rng = np.random.default_rng(5)
+    probe, r = rng.normal(0, 50, (1000, 2)), G.rotation_2d(0.7)
+    fused = (probe @ r != probe[:, :1] * r[0] + probe[:, 1:] * r[1]).any()  # numpy's matmul is not x*a + y*b
+    for shape in [(2,), (0, 2), (5, 2), (80, 21, 2), (55, 6, 2), (7, 5, 6, 2)]:
+        for dtype in (np.float64, np.float32):
+            ego, yaw = rng.normal(0, 300, 2), float(rng.uniform(-4, 4))
+            xy = (ego + rng.normal(0, 60, shape)).astype(dtype)
+            local = G.city_to_ego(xy, ego, yaw)
+            back = G.ego_to_city(local, ego, yaw)
+            ref_local = (xy - ego) @ G.rotation_2d(yaw)
+            ref_back = local @ G.rotation_2d(yaw).T + ego
+            assert local.shape == shape and local.dtype == ref_local.dtype == np.float64
+            np.testing.assert_array_max_ulp(local, ref_local, maxulp=1)
+            np.testing.assert_array_max_ulp(back, ref_back, maxulp=1)
+            if fused:
+                np.testing.assert_array_equal(local, ref_local)
+                np.testing.assert_array_equal(back, ref_back)
+    # numpy's own expression where the compiled one does not apply: a float32 pose, a batch of poses
+    xy32, ego32 = rng.normal(0, 9, (4, 2)).astype(np.float32), np.float32([1.0, 2.0])
+    assert G.city_to_ego(xy32, ego32, np.float32(0.3)).dtype == np.float32
+    yaws = np.array([0.1, 0.2, 0.3, 0.4])
+    np.testing.assert_array_equal(
+        G.city_to_ego(xy32[:, None, :], ego32, yaws[:, None]), (xy32[:, None, :] - ego32) @ G.rotation_2d(yaws[:, None])
+    )
+
+
 def test_rotations_and_frame_transforms_invert():
     yaw = np.array([0.3, -2.0])
     r2 = G.rotation_2d(yaw)

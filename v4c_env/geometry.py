@@ -12,6 +12,10 @@ import math
 
 import numba
 import numpy as np
+from llvmlite import ir as llvm_ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 SWEEP_HZ = 10  # LiDAR sweeps (and ground-truth annotations) per second
 SWEEP_DT_S = 1.0 / SWEEP_HZ
@@ -80,13 +84,73 @@ def yaw_of(rotation: np.ndarray) -> np.ndarray:
 
 
 def city_to_ego(xy: np.ndarray, ego_xy: np.ndarray, ego_yaw: float) -> np.ndarray:
-    """(..., 2) city-frame points into the ego frame of a pose (ego_xy (2,), ego_yaw scalar)."""
-    return (np.asarray(xy) - ego_xy) @ rotation_2d(ego_yaw)
+    """(..., 2) city-frame points into the ego frame of a pose (ego_xy (2,), ego_yaw scalar):
+    `(xy - ego_xy) @ rotation_2d(ego_yaw)`."""
+    rotation = rotation_2d(ego_yaw)
+    ego = np.asarray(ego_xy, dtype=np.float64)
+    points = np.asarray(xy)
+    if not _compiled_case(points, ego_xy, rotation):
+        return (points - ego_xy) @ rotation
+    flat = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    out = _transform(flat, ego[0], ego[1], True, rotation[0, 0], rotation[0, 1], rotation[1, 0], rotation[1, 1], False)
+    return out.reshape(points.shape)
 
 
 def ego_to_city(xy: np.ndarray, ego_xy: np.ndarray, ego_yaw: float) -> np.ndarray:
-    """(..., 2) ego-frame points into the city frame; the inverse of `city_to_ego`."""
-    return np.asarray(xy) @ rotation_2d(ego_yaw).T + ego_xy
+    """(..., 2) ego-frame points into the city frame, `xy @ rotation_2d(ego_yaw).T + ego_xy`; the
+    inverse of `city_to_ego`."""
+    rotation = rotation_2d(ego_yaw)
+    ego = np.asarray(ego_xy, dtype=np.float64)
+    points = np.asarray(xy)
+    if not _compiled_case(points, ego_xy, rotation):
+        return points @ rotation.T + ego_xy
+    flat = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    out = _transform(flat, ego[0], ego[1], False, rotation[0, 0], rotation[1, 0], rotation[0, 1], rotation[1, 1], True)
+    return out.reshape(points.shape)
+
+
+def _compiled_case(points: np.ndarray, ego_xy, rotation: np.ndarray) -> bool:
+    """Whether numpy would compute the transform in float64 from float64 inputs (else it runs as
+    numpy's own expression: another dtype, a batch of poses, or a shape to complain about)."""
+    ego = np.asarray(ego_xy)
+    return (
+        rotation.dtype == np.float64
+        and points.dtype.kind == "f"
+        and points.shape[-1:] == (2,)
+        and ego.shape == (2,)
+        and np.result_type(points.dtype, ego.dtype) == np.float64
+    )
+
+
+@numba.njit(cache=True)
+def _transform(xy, ox, oy, subtract, r00, r01, r10, r11, add):
+    """(n, 2) points ((xy - o) if subtract) @ [[r00, r01], [r10, r11]] (+ o if add), each entry as
+    numpy's matmul computes it through BLAS on an FMA CPU: fma(y, r1j, x * r0j), one rounding
+    less than x * r0j + y * r1j (tests hold it to numpy's matmul, within one ulp anywhere)."""
+    out = np.empty_like(xy)
+    for i in range(xy.shape[0]):
+        x, y = xy[i, 0], xy[i, 1]
+        if subtract:
+            x, y = x - ox, y - oy
+        a, b = fma(y, r10, x * r00), fma(y, r11, x * r01)
+        if add:
+            a, b = a + ox, b + oy
+        out[i, 0], out[i, 1] = a, b
+    return out
+
+
+@intrinsic
+def fma(typingctx, a, b, c):
+    """a * b + c with one rounding (LLVM's llvm.fma: the CPU's instruction, or libm's exact fma),
+    for float64 a, b, c in compiled code."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        double = llvm_ir.DoubleType()
+        fn = cgutils.get_or_insert_function(builder.module, llvm_ir.FunctionType(double, [double] * 3), "llvm.fma.f64")
+        return builder.call(fn, args)
+
+    return sig, codegen
 
 
 def norm2(v: np.ndarray) -> np.ndarray:
