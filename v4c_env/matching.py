@@ -183,43 +183,35 @@ def match_all(
 
 def _one_to_one(d: np.ndarray, threshold_m: float) -> Match:
     """`assign(d, "one_to_one", threshold_m)`: the block of tracks and objects with an allowed pair
-    gathered by a compiled loop, then scipy's solver on it, as there. When no track or object has
-    two allowed pairs, those pairs are the one optimum and the solver is not needed."""
-    rows_in, cols_in, cost, disjoint = _allowed_block(d, threshold_m)
+    gathered by a compiled loop, then scipy's solver on it, as there."""
+    rows_in, cols_in, cost = _allowed_block(d, threshold_m)
     gt_index = np.full(d.shape[0], -1, dtype=np.int64)
     distance = np.full(d.shape[0], np.inf)
-    if disjoint:
-        rows, cols = np.nonzero(cost < threshold_m)
-    elif rows_in.size:
+    if rows_in.size:
         rows, cols = linear_sum_assignment(cost)
-    else:
-        return Match(gt_index, distance)
-    _keep_allowed(d, threshold_m, rows_in[rows], cols_in[cols], gt_index, distance)
+        _keep_allowed(d, threshold_m, rows_in[rows], cols_in[cols], gt_index, distance)
     return Match(gt_index, distance)
 
 
 @numba.njit(cache=True)
 def _allowed_block(d, threshold):
-    """Rows and columns of `d` with an entry below the threshold, the cost `assign` gives the
-    solver on that block (forbidden pairs cost more than any set of allowed ones), and whether
-    every row and column of it has exactly one allowed entry."""
+    """Rows and columns of `d` with an entry below the threshold, and the cost `assign` gives the
+    solver on that block (forbidden pairs cost more than any set of allowed ones)."""
     p, g = d.shape
-    row_count = np.zeros(p, dtype=np.int64)
-    col_count = np.zeros(g, dtype=np.int64)
+    row_ok = np.zeros(p, dtype=np.bool_)
+    col_ok = np.zeros(g, dtype=np.bool_)
     for i in range(p):
         for j in range(g):
             if d[i, j] < threshold:
-                row_count[i] += 1
-                col_count[j] += 1
-    rows_in, cols_in = np.flatnonzero(row_count), np.flatnonzero(col_count)
-    disjoint = rows_in.size > 0 and row_count.max() == 1 and col_count.max() == 1
+                row_ok[i] = col_ok[j] = True
+    rows_in, cols_in = np.flatnonzero(row_ok), np.flatnonzero(col_ok)
     forbidden = threshold * (rows_in.size + cols_in.size + 1)
     cost = np.empty((rows_in.size, cols_in.size))
     for a in range(rows_in.size):
         for b in range(cols_in.size):
             v = d[rows_in[a], cols_in[b]]
             cost[a, b] = v if v < threshold else forbidden
-    return rows_in, cols_in, cost, disjoint
+    return rows_in, cols_in, cost
 
 
 @numba.njit(cache=True)

@@ -245,15 +245,16 @@ def _scored_predictions(
     else:
         inside = np.zeros(0, dtype=bool)
     sel = np.flatnonzero(inside)
-    sel = sel[np.argsort(frame_all[sel], kind="stable")]
+    if (np.diff(frame_all[sel]) < 0).any():  # a stable sort of sorted frames changes nothing
+        sel = sel[np.argsort(frame_all[sel], kind="stable")]
     num_p = len(sel)
-    cls = pred.class_id[sel].astype(np.int64)
+    cls = pred.class_id[sel].astype(np.int64, copy=False)
     xy = xy_all[sel]
     p_k = num_modes[sel]
-    scores = pred.mode_scores[sel].astype(np.float64)
+    scores = pred.mode_scores[sel].astype(np.float64, copy=False)
     if pred.num_modes is not None:
         scores = np.where(np.arange(k_max)[None, :] < p_k[:, None], scores, -np.inf)
-    traj = pred.trajectories[sel].astype(np.float64)
+    traj = pred.trajectories[sel].astype(np.float64, copy=False)
     rows = np.arange(num_p)
     top_mode = np.argmax(scores, axis=1) if num_p else np.zeros(0, dtype=np.int64)
 
@@ -263,21 +264,24 @@ def _scored_predictions(
         f32 = pred.profile_float32[sel]
     else:
         f32 = np.full(num_p, pred.trajectories.dtype == np.float32 and pred.xy.dtype == np.float32)
-    fp_prof = np.empty(num_p, dtype=np.int64)
-    for mask, dtype in ((~f32, np.float64), (f32, np.float32)):
-        if mask.any():
-            fp_prof[mask] = _pred_profiles(
-                traj[rows[mask], top_mode[mask]].astype(dtype),
-                xy[mask].astype(dtype),
-                cls[mask],
-                tol_steps[mask],
-            )
+    if not f32.any():  # all in float64: no split
+        fp_prof = _pred_profiles(traj[rows, top_mode], xy, cls, tol_steps)
+    else:
+        fp_prof = np.empty(num_p, dtype=np.int64)
+        for mask, dtype in ((~f32, np.float64), (f32, np.float32)):
+            if mask.any():
+                fp_prof[mask] = _pred_profiles(
+                    traj[rows[mask], top_mode[mask]].astype(dtype),
+                    xy[mask].astype(dtype),
+                    cls[mask],
+                    tol_steps[mask],
+                )
     return _Agents(
         frame_all[sel],
         cls,
         xy,
         fp_prof,
-        det=pred.detection_scores[sel].astype(np.float64),
+        det=pred.detection_scores[sel].astype(np.float64, copy=False),
         num_modes=p_k,
         scores=scores,
         traj=traj,
