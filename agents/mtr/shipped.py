@@ -41,3 +41,9 @@ def ablation(name: str) -> MTRPolicy:
     if name not in ABLATIONS:
         raise ValueError(f"unknown MTR ablation {name!r}; valid names: {', '.join(ABLATIONS)}")
     return _load(CHECKPOINTS / f"ablation_{name}.pt")
+
+
+# `mtr --checkpoint PATH` (and `mtr-pretrained --checkpoint PATH`) loads PATH as an MTR: the names
+# stand for the model, the factories for its shipped weights.
+finetuned.load = MTRPolicy.load
+pretrained.load = MTRPolicy.load

@@ -32,3 +32,9 @@ def test_shipped_files_are_small():
 def test_unknown_ablation_name():
     with pytest.raises(ValueError, match="valid names: one_to_one_t0"):
         shipped.ablation("nearest")
+
+
+def test_a_name_with_a_checkpoint_loads_that_file():
+    policy = load_forecaster("mtr", checkpoint=shipped.PRETRAINED)  # the name, other weights
+    assert isinstance(policy, MTRPolicy)
+    assert {phase for phase, epochs in policy.progress.items() if epochs} == {"pretrain"}
