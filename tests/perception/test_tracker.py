@@ -167,6 +167,7 @@ def test_backends_identical_on_benchmark_stream():
         TrackerConfig(max_gap=1),  # gaps longer than max_gap are not filled
         TrackerConfig(max_age=5, max_gap=4, history=3),  # fills older than the history ring
         TrackerConfig(max_age=5, max_gap=3, history=8),  # gaps of 1..3 sweeps, one short of max_age
+        TrackerConfig(max_gap=50),  # longer than any gap a live track can have (max_age - 1)
     ],
 )
 def test_backends_identical_with_other_gap_and_history_settings(config):

@@ -72,7 +72,7 @@ class BatchedBackend:
         m, n = boxes.shape[0], self.n
         if n + m > self.slots.size:
             self._allocate(max(2 * (n + m), 64))
-        fill_rows = m * self.config.max_gap
+        fill_rows = m * min(self.config.max_gap, self.config.max_age - 1)  # see kernels.advance
         if fill_rows > self._fill_f.shape[0]:
             self._fill_f = np.zeros((2 * fill_rows, kernels.FILL_FLOAT_WIDTH))
             self._fill_k = np.zeros((2 * fill_rows, kernels.FILL_INT_WIDTH), dtype=np.int64)

@@ -247,8 +247,12 @@ def _fill_gaps(f, k, past, flags, matched, gap, new_boxes, sweep, max_gap, sweep
     but not yet their last box; one fill row per (track, missed sweep), by (sweep, id). Returns the
     number of fill rows."""
     history = past.shape[1]
+    longest = 0
+    for g in gap:
+        if g <= max_gap:
+            longest = max(longest, g)
     count = 0
-    for back in range(max_gap, 0, -1):  # oldest missed sweep first
+    for back in range(longest, 0, -1):  # oldest missed sweep first
         for q in range(matched.size):
             g = gap[q]
             if g < back or g > max_gap:
@@ -415,7 +419,8 @@ def advance(tables, slots, n, next_id, sweep, detections, pairs, config, out, fi
         detections: (boxes (m, 7), class_ids (m,), scores (m,)).
         config: (iou_threshold, max_age, max_gap, sweep_hz).
         out: (ids, boxes, class_ids, scores, velocities, hits), m rows each: the sweep's output.
-        fills: (fill_f, fill_k) with room for m * max_gap rows: the gap fills, by (sweep, id).
+        fills: (fill_f, fill_k) with room for m * min(max_gap, max_age - 1) rows (a live track
+            has missed at most max_age - 1 sweeps): the gap fills, by (sweep, id).
 
     Returns:
         (live tracks, next id, fill rows).
