@@ -30,7 +30,9 @@ Error mechanisms of one simulated detector, per ground-truth object and sweep:
 - Scores rank like a real detector's: a logistic of visibility, range and the box's own error.
 
 All randomness comes from the numpy Generator passed in, in a fixed order: the same seed gives the
-same detections.
+same detections. The arithmetic runs as compiled loops (`detector_kernels`) between numpy's
+transcendental ufuncs; tests/perception/detector_oracle.py keeps the plain-numpy version, which
+gives the same detections bit for bit.
 """
 
 from __future__ import annotations
