@@ -73,9 +73,10 @@ def test_compiled_frame_transforms_are_numpys_matmul():
     xy32, ego32 = rng.normal(0, 9, (4, 2)).astype(np.float32), np.float32([1.0, 2.0])
     assert G.city_to_ego(xy32, ego32, np.float32(0.3)).dtype == np.float32
     yaws = np.array([0.1, 0.2, 0.3, 0.4])
-    np.testing.assert_array_equal(
-        G.city_to_ego(xy32[:, None, :], ego32, yaws[:, None]), (xy32[:, None, :] - ego32) @ G.rotation_2d(yaws[:, None])
-    )
+    for pts, ego in ((xy32, ego32), (xy32.astype(np.float64), np.array([1.0, 2.0]))):
+        expected = (pts[:, None, :] - ego) @ G.rotation_2d(yaws[:, None])
+        np.testing.assert_array_equal(G.city_to_ego(pts[:, None, :], ego, yaws[:, None]), expected)
+        np.testing.assert_array_equal(G.city_to_ego(pts, ego, yaws[:1]), (pts - ego) @ G.rotation_2d(yaws[:1]))
 
 
 def test_rotations_and_frame_transforms_invert():

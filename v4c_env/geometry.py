@@ -114,7 +114,8 @@ def _compiled_case(points: np.ndarray, ego_xy, rotation: np.ndarray) -> bool:
     numpy's own expression: another dtype, a batch of poses, or a shape to complain about)."""
     ego = np.asarray(ego_xy)
     return (
-        rotation.dtype == np.float64
+        rotation.shape == (2, 2)
+        and rotation.dtype == np.float64
         and points.dtype.kind == "f"
         and points.shape[-1:] == (2,)
         and ego.shape == (2,)

@@ -206,7 +206,7 @@ class PredictionArrays:
             (self.xy.reshape(p, 2), "xy"),
         )
         for arr, name in checks:
-            if arr.dtype.kind != "f":
+            if arr.dtype.kind != "f" or np.isfinite(arr).all():  # the common case: one pass
                 continue
             ok = np.isfinite(arr)
             if self.num_modes is not None and name in ("trajectories", "mode_scores"):
@@ -215,11 +215,11 @@ class PredictionArrays:
             bad = np.flatnonzero(~ok.all(axis=1))
             if bad.size:
                 raise ValueError(f"prediction {bad[0]}: {name} contains NaN or infinity")
-        bad = np.flatnonzero((self.class_id < 0) | (self.class_id >= NUM_CLASSES))
-        if bad.size:
+        if p and (self.class_id.min() < 0 or self.class_id.max() >= NUM_CLASSES):
+            bad = np.flatnonzero((self.class_id < 0) | (self.class_id >= NUM_CLASSES))
             raise ValueError(f"prediction {bad[0]}: class_id {self.class_id[bad[0]]} is not a category")
-        bad = np.flatnonzero(self.frame < 0)
-        if bad.size:
+        if p and self.frame.min() < 0:
+            bad = np.flatnonzero(self.frame < 0)
             raise ValueError(f"prediction {bad[0]}: negative frame index")
 
     def __len__(self) -> int:
