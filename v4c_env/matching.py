@@ -226,10 +226,10 @@ def _keep_allowed(d, threshold, rows, cols, gt_index, distance):
 
 @numba.njit(cache=True)
 def _distance_matrices(track_xy, track_mask, gt_xy, gt_mask, max_m):
-    """(t0, past) (P, G) distances as `distances` computes them, bit for bit below max_m; a past
-    distance provably >= max_m may be inf: the bounding boxes of the two histories that far apart
-    (every shared step is), or the distances of the first shared steps already summing to max_m
-    times their number (the rest only adds)."""
+    """(t0, past) (P, G) distances as `distances` computes them, bit for bit below max_m; one
+    provably >= max_m may be inf: for t0 its square, for the past the bounding boxes of the two
+    histories that far apart (every shared step is), or the distances of the first shared steps
+    already summing to max_m times their number (the rest only adds)."""
     p, h = track_mask.shape
     g = gt_mask.shape[0]
     t0 = np.full((p, g), np.inf)
@@ -244,7 +244,9 @@ def _distance_matrices(track_xy, track_mask, gt_xy, gt_mask, max_m):
             if track_mask[i, last] and gt_mask[j, last]:
                 dx = track_xy[i, last, 0] - gt_xy[j, last, 0]
                 dy = track_xy[i, last, 1] - gt_xy[j, last, 1]
-                t0[i, j] = np.sqrt(dx * dx + dy * dy)
+                squared = dx * dx + dy * dy
+                if squared < bound * bound:
+                    t0[i, j] = np.sqrt(squared)
             gap_x = max(0.0, t_box[i, 0] - g_box[j, 2], g_box[j, 0] - t_box[i, 2])
             gap_y = max(0.0, t_box[i, 1] - g_box[j, 3], g_box[j, 1] - t_box[i, 3])
             if gap_x * gap_x + gap_y * gap_y >= bound * bound:  # also a history without a step (inf)

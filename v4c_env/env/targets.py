@@ -70,10 +70,12 @@ def _fill(gt_index, distance, gt_class, future, future_mask, f10, f10_mask, *t):
             matched[k, i] = True
             t_class[k, i] = gt_class[g]
             t_distance[k, i] = distance[k, i]
-            t_future[k, i] = future[g]
-            t_future_mask[k, i] = future_mask[g]
-            t_f10[k, i] = f10[g]
-            t_f10_mask[k, i] = f10_mask[g]
+            for step in range(future.shape[1]):
+                t_future[k, i, step, 0], t_future[k, i, step, 1] = future[g, step, 0], future[g, step, 1]
+                t_future_mask[k, i, step] = future_mask[g, step]
+            for step in range(f10.shape[1]):
+                t_f10[k, i, step, 0], t_f10[k, i, step, 1] = f10[g, step, 0], f10[g, step, 1]
+                t_f10_mask[k, i, step] = f10_mask[g, step]
 
 
 def ground_truth_futures(config: EnvConfig, episode: Episode, sweep: int, objects: np.ndarray):
