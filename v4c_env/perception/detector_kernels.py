@@ -21,6 +21,30 @@ import numpy as np
 
 
 @numba.njit(cache=True)
+def argsort_stable(keys):
+    """(K,) int64 order of float64 `keys` (no NaN), ascending, equal keys in input order: a
+    bottom-up merge sort, which numba compiles far faster than np.argsort's kinds."""
+    n = keys.size
+    order = np.arange(n)
+    buffer = np.empty(n, dtype=np.int64)
+    width = 1
+    while width < n:
+        for lo in range(0, n, 2 * width):
+            mid, hi = min(lo + width, n), min(lo + 2 * width, n)
+            a, b = lo, mid
+            for k in range(lo, hi):
+                if a < mid and (b >= hi or keys[order[a]] <= keys[order[b]]):
+                    buffer[k] = order[a]
+                    a += 1
+                else:
+                    buffer[k] = order[b]
+                    b += 1
+        order, buffer = buffer, order
+        width *= 2
+    return order
+
+
+@numba.njit(cache=True)
 def ar1(eps, rho):
     """(T, M) stationary unit-variance AR(1) processes along axis 0, written over their
     innovations `eps` (T, M), which it returns."""
@@ -112,7 +136,7 @@ def close_pairs(xy, group, radius):
     by_group = np.arange(n)
     for a in range(1, n):
         if group[a] < group[a - 1]:
-            by_group = np.argsort(group, kind="mergesort")
+            by_group = argsort_stable(group.astype(np.float64))
             break
     # The x window only prunes; the rounding of sqrt(dx * dx) may sit an ulp below |dx|.
     window = radius * (1.0 + 1e-12) + 1e-12
@@ -124,8 +148,13 @@ def close_pairs(xy, group, radius):
         hi = lo + 1
         while hi < n and group[by_group[hi]] == group[by_group[lo]]:
             hi += 1
-        members = by_group[lo:hi]
-        members = members[np.argsort(xy[members, 0])]
+        x = np.empty(hi - lo)
+        for k in range(hi - lo):
+            x[k] = xy[by_group[lo + k], 0]
+        by_x = argsort_stable(x)
+        members = np.empty(hi - lo, dtype=np.int64)
+        for k in range(hi - lo):
+            members[k] = by_group[lo + by_x[k]]
         for a in range(members.size):
             i = members[a]
             for b in range(a + 1, members.size):
@@ -140,9 +169,16 @@ def close_pairs(xy, group, radius):
                     cols.append(max(i, j))
                     dists.append(d)
         lo = hi
-    i_out, j_out, d_out = _ints(rows), _ints(cols), _floats(dists)
-    keep = np.argsort(i_out * n + j_out)
-    return i_out[keep], j_out[keep], d_out[keep]
+    keys = np.empty(len(rows) - 1)
+    for k in range(keys.size):
+        keys[k] = rows[k + 1] * n + cols[k + 1]
+    keep = argsort_stable(keys)
+    i_out = np.empty(keep.size, dtype=np.int64)
+    j_out = np.empty(keep.size, dtype=np.int64)
+    d_out = np.empty(keep.size)
+    for k in range(keep.size):
+        i_out[k], j_out[k], d_out[k] = rows[keep[k] + 1], cols[keep[k] + 1], dists[keep[k] + 1]
+    return i_out, j_out, d_out
 
 
 @numba.njit(cache=True)
@@ -161,15 +197,17 @@ def rank_boxes(sweep, class_ids, scores, num_classes, num_sweeps):
         key = sweep[a] * num_classes + class_ids[a]
         order[fill[key]] = a
         fill[key] += 1
-    runs = [0]
+    runs = np.zeros(start.size, dtype=np.int64)
+    num_runs = 0
     for key in range(start.size - 1):
         lo, hi = start[key], start[key + 1]
         if hi == lo:
             continue
         # ... and a stable sort by decreasing score within it.
         _sort_by_decreasing_score(order, lo, hi, scores)
-        runs.append(hi)
-    return order, np.array(runs, dtype=np.int64)
+        num_runs += 1
+        runs[num_runs] = hi
+    return order, runs[: num_runs + 1].copy()
 
 
 @numba.njit(cache=True)
@@ -228,8 +266,14 @@ def _sort_by_decreasing_score(index, lo, hi, scores):
     """Stable in-place sort of index[lo:hi] by decreasing scores[index]: insertion for the short
     slices (runs of a class, a sweep's few classes), a merge sort for long ones."""
     if hi - lo > 64:
-        part = index[lo:hi].copy()
-        index[lo:hi] = part[np.argsort(-scores[part], kind="mergesort")]
+        negated = np.empty(hi - lo)
+        part = np.empty(hi - lo, dtype=np.int64)
+        for k in range(hi - lo):
+            part[k] = index[lo + k]
+            negated[k] = -scores[part[k]]
+        by_score = argsort_stable(negated)
+        for k in range(hi - lo):
+            index[lo + k] = part[by_score[k]]
         return
     for a in range(lo + 1, hi):
         k = index[a]
@@ -255,7 +299,7 @@ def _closer(xy, a, b, radius):
 def _merge_long_run(xy, owner, lo, hi, radius):
     """`greedy_merge`'s pass over the ranked boxes lo..hi-1 of one run, each reference scanning
     the boxes within `radius` of its x in the run sorted by x."""
-    by_x = lo + np.argsort(xy[lo:hi, 0])
+    by_x = lo + argsort_stable(xy[lo:hi, 0])
     position = np.empty(hi - lo, dtype=np.int64)
     for p in range(hi - lo):
         position[by_x[p] - lo] = p
@@ -393,11 +437,12 @@ def clutter_draws(rng, num_sweeps, rate, death):
     alive = np.zeros(0, dtype=np.int64)
     num_born = 0
     for t in range(num_sweeps):
-        if alive.size:
-            survives = np.empty(alive.size, dtype=np.bool_)
-            for a in range(alive.size):
-                survives[a] = rng.random() >= death
-            alive = alive[survives]
+        survivors = 0
+        for a in range(alive.size):
+            if rng.random() >= death:
+                alive[survivors] = alive[a]
+                survivors += 1
+        alive = alive[:survivors]
         count = rng.poisson(rate)
         if count:
             # One Generator call per variable and birth sweep, filled in order: the stream of
