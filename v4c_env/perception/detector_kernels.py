@@ -329,10 +329,13 @@ def order_by_score(ref_rows, sweep, scores, num_sweeps):
         ends[sweep[ref_rows[k]]] += 1
     ends = np.cumsum(ends)
     final = np.arange(m)
+    ref_scores = np.empty(m)
+    for k in range(m):
+        ref_scores[k] = scores[ref_rows[k]]
     lo = 0
     for t in range(num_sweeps):
         hi = ends[t]
-        _sort_by_decreasing_score(final, lo, hi, scores[ref_rows])
+        _sort_by_decreasing_score(final, lo, hi, ref_scores)
         lo = hi
     return final, ends
 
