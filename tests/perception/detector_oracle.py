@@ -404,36 +404,16 @@ def ensemble_sweeps(
 
     Returns:
         num_sweeps tuples as `ensemble` returns them.
-
-    Raises:
-        ValueError: on mismatched shapes, non-finite values, a non-positive radius or a sweep
-            outside [0, num_sweeps).
     """
     boxes = np.asarray(boxes, dtype=np.float64)
     class_ids = np.asarray(class_ids)
     scores = np.asarray(scores, dtype=np.float64)
     sweep = np.asarray(sweep)
     n = len(scores)
-    if boxes.shape != (n, 7) or class_ids.shape != (n,):
-        raise ValueError(
-            f"ensemble: boxes {boxes.shape}, class_ids {class_ids.shape}, scores {scores.shape} "
-            f"do not describe the same (N, 7) / (N,) boxes"
-        )
+    # Inputs are valid here (the production function checks them); the oracle is the algorithm only.
     if gt_index is None:
         gt_index = np.full(n, -1, dtype=np.int32)
     gt_index = np.asarray(gt_index)
-    if gt_index.shape != (n,):
-        raise ValueError(f"ensemble: gt_index has shape {gt_index.shape}, expected ({n},)")
-    if sweep.shape != (n,):
-        raise ValueError(f"ensemble: sweep has shape {sweep.shape}, expected ({n},)")
-    if n and (sweep.min() < 0 or sweep.max() >= num_sweeps):
-        raise ValueError(f"ensemble: sweep indices must lie in [0, {num_sweeps})")
-    if not np.isfinite(boxes).all():
-        raise ValueError("ensemble: boxes contain NaN or infinity")
-    if not np.isfinite(scores).all():
-        raise ValueError("ensemble: scores contain NaN or infinity")
-    if not (np.isfinite(radius_m) and radius_m > 0):
-        raise ValueError(f"ensemble: radius_m must be > 0, got {radius_m!r}")
 
     # Sweeps as 16-bit keys where they fit: numpy's stable sort of those is a radix sort, faster.
     sweep = sweep.astype(np.int16 if num_sweeps <= np.iinfo(np.int16).max else np.int64)
