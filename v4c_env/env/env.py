@@ -19,7 +19,8 @@ from v4c_env.env.observation import frame_state, observation_space, observe
 from v4c_env.env.targets import frame_info
 from v4c_env.env.view import FrameView, frame_view
 from v4c_env.geometry import FRAME_STRIDE
-from v4c_env.metrics.forecasting import GroundTruthAgents, PredictionArrays, evaluate_arrays, headline_metrics
+from v4c_env.metrics.forecasting import GroundTruthAgents, PredictionArrays, headline_metrics
+from v4c_env.metrics.forecasting_core import ScoredTruth, evaluate_scored
 from v4c_env.perception.config import PerceptionConfig
 from v4c_env.perception.detector import detect_scene
 from v4c_env.perception.tracker import Tracker, TrackerConfig
@@ -229,7 +230,7 @@ class V4CForecastEnv(gym.Env):
         frame_pred = frame_predictions(episode, state, trajectories, scores)  # frame 0 of this frame's truth
         self._predictions.append(frame_pred)
         self._answered = (state, frame_pred)
-        frame_metrics = headline_metrics(self._evaluate(frame_pred, episode.frame_ground_truth[state.frame]))
+        frame_metrics = headline_metrics(self._evaluate(frame_pred, episode.truth.frame_scored[state.frame]))
         reward = 0.0 if not np.isfinite(frame_metrics["mAP_F"]) else frame_metrics["mAP_F"]
 
         frame = state.frame + 1
@@ -255,7 +256,9 @@ class V4CForecastEnv(gym.Env):
 
     def episode_metrics(self) -> dict:
         """mAP_f, non-linear mAP_f, ADE and FDE of the episode's forecasts so far."""
-        return headline_metrics(self._evaluate(self.episode_predictions(), self.episode_ground_truth()))
+        if self._episode is None:
+            raise ValueError("episode_metrics() called before reset()")
+        return headline_metrics(self._evaluate(self.episode_predictions(), self._episode.truth.scored))
 
     def episode_ground_truth(self) -> GroundTruthAgents:
         """The ground truth of the whole episode (every frame with futures), as the metric takes it."""
@@ -273,9 +276,8 @@ class V4CForecastEnv(gym.Env):
             raise ValueError("official_predictions() called before reset()")
         return official(self._episode, self.episode_predictions())
 
-    def _evaluate(self, predictions: PredictionArrays, gt: GroundTruthAgents):
-        c = self.config
-        return evaluate_arrays(predictions, gt, top_k=c.top_k, max_range_m=c.max_range_m, compat=c.compat)
+    def _evaluate(self, predictions: PredictionArrays, truth: ScoredTruth):
+        return evaluate_scored(predictions, truth, top_k=self.config.top_k, compat=self.config.compat)
 
     # ------------------------------------------------------------------ rendering
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from v4c_env.env.config import FUTURE_10HZ, MAX_BUFFER_BYTES, EnvConfig, buffer_bytes
 from v4c_env.metrics.forecasting import GroundTruthAgents
+from v4c_env.metrics.forecasting_core import ScoredTruth, score_truth
 from v4c_env.perception.detections import Detections
 from v4c_env.perception.tracker import SweepTracks
 from v4c_env.scene import ForecastFrames, Scene, SceneMap, forecast_frames
@@ -65,6 +66,7 @@ class SceneTruth:
         scene: the scene it is the truth of.
         frames: the protocol's 2 Hz frames; last_frame: the last one with ground-truth futures.
         ground_truth: the episode's GroundTruthAgents; frame_ground_truth: each frame's, 0..last_frame.
+        scored, frame_scored: the same scored within the config's max_range_m (what the metric takes).
         gt_xy: (N, history_steps - 1 + num_sweeps + FUTURE_10HZ, 2) float64 and gt_valid (same, bool):
             the scene's track centres track-major, padded before and after, so that the past window
             of sweep s is [s, s + history_steps) and its 10 Hz future follows it.
@@ -76,6 +78,8 @@ class SceneTruth:
     last_frame: int
     ground_truth: GroundTruthAgents
     frame_ground_truth: tuple[GroundTruthAgents, ...]
+    scored: ScoredTruth
+    frame_scored: tuple[ScoredTruth, ...]
     gt_xy: np.ndarray
     gt_valid: np.ndarray
     map: MapArrays | None
@@ -110,7 +114,11 @@ class SceneTruth:
         gt_xy[:, pad : pad + t] = np.where(scene.valid[..., None], scene.boxes[..., :2], 0.0).transpose(1, 0, 2)
         gt_valid[:, pad : pad + t] = scene.valid.T
         gt_xy.flags.writeable = gt_valid.flags.writeable = False
-        return SceneTruth(scene, frames, last_frame, ground_truth, frame_gt, gt_xy, gt_valid, scene_map)
+        scored = score_truth(ground_truth, config.max_range_m)
+        frame_scored = tuple(score_truth(gt, config.max_range_m) for gt in frame_gt)
+        return SceneTruth(
+            scene, frames, last_frame, ground_truth, frame_gt, scored, frame_scored, gt_xy, gt_valid, scene_map
+        )
 
 
 @dataclass(frozen=True)

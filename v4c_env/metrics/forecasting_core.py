@@ -39,7 +39,7 @@ from v4c_env.metrics.forecasting_arrays import (
     PredictionArrays,
     norm2,
 )
-from v4c_env.metrics.forecasting_kernels import pair_errors, score_cells
+from v4c_env.metrics.forecasting_kernels import frame_cells, norms2, pair_errors, score_cells
 from v4c_env.taxonomy import MEAN_SPEED_BY_ID, NUM_CLASSES
 
 _RECALL_POINTS = np.linspace(0, 1, NUM_RECALL_SAMPLES)
@@ -93,7 +93,103 @@ def evaluate_arrays(
             f"(there are {ground_truth.num_frames})"
         )
     where = describe if describe is not None else (lambda i: f"prediction {i}")
-    return _evaluate(predictions, ground_truth, top_k, float(max_range_m), compat, where)
+    g = _scored_ground_truth(ground_truth, float(max_range_m))
+    return _evaluate(predictions, ground_truth, g, top_k, float(max_range_m), compat, where)
+
+
+@dataclass(frozen=True)
+class ScoredTruth:
+    """Ground truth with its range filter and motion profiles done (`score_truth`): they do not
+    depend on the forecasts, so a frame scored many times (the environment's reward) does them once."""
+
+    ground_truth: GroundTruthAgents
+    max_range_m: float
+    agents: _Agents
+
+
+def score_truth(ground_truth: GroundTruthAgents, max_range_m: float = 50) -> ScoredTruth:
+    """`ground_truth` scored for `evaluate_scored` with this range (as `evaluate_arrays` would)."""
+    check_options(5, max_range_m, "av2")
+    return ScoredTruth(ground_truth, float(max_range_m), _scored_ground_truth(ground_truth, float(max_range_m)))
+
+
+def evaluate_scored(
+    predictions: PredictionArrays, truth: ScoredTruth, top_k: int = 5, compat: str = "av2"
+) -> ForecastingResult:
+    """`evaluate_arrays(predictions, truth.ground_truth, top_k, truth.max_range_m, compat)`, the
+    same cells, with the ground truth scored beforehand. One frame of float64 forecasts with every
+    mode (the environment's step) runs as one compiled kernel (`forecasting_kernels.frame_cells`)."""
+    gt = truth.ground_truth
+    if not _frame_kernel_applies(predictions, truth, top_k, compat):
+        check_options(top_k, truth.max_range_m, compat)
+        if len(predictions) and predictions.frame.max() >= gt.num_frames:
+            return evaluate_arrays(predictions, gt, top_k, truth.max_range_m, compat)  # its error message
+        where = lambda i: f"prediction {i}"  # noqa: E731
+        return _evaluate(predictions, gt, truth.agents, top_k, truth.max_range_m, compat, where)
+    g = truth.agents
+    ap, ade, fde, num_gt = frame_cells(
+        predictions.xy,
+        predictions.trajectories,
+        predictions.mode_scores,
+        predictions.detection_scores,
+        predictions.class_id,
+        gt.frame_ego_xy[0],
+        bool(gt.frame_evaluated[0]),
+        truth.max_range_m,
+        g.cls,
+        g.xy,
+        g.future,
+        g.num_future,
+        g.profile,
+        top_k,
+        compat == "av2",
+        _THRESHOLDS,
+        TP_THRESHOLD_INDEX,
+        FORECAST_SCALAR,
+        MEAN_SPEED_BY_ID,
+        _RECALL_POINTS,
+        MAX_DISPLACEMENT_M,
+        NUM_PROFILES,
+        NUM_CLASSES,
+    )
+    return _result(ap, ade, fde, num_gt, compat)
+
+
+def _frame_kernel_applies(pred: PredictionArrays, truth: ScoredTruth, top_k, compat) -> bool:
+    """Whether `frame_cells` computes these cells: one frame, float64 arrays, every mode existing,
+    valid options (anything else, errors included, takes the numpy path)."""
+    k = pred.trajectories.shape[1]
+    gt = truth.ground_truth
+    arrays = (pred.xy, pred.trajectories, pred.mode_scores, pred.detection_scores, gt.xy, gt.future_xy, gt.frame_ego_xy)
+    return (
+        _FMA_NORMS
+        and gt.num_frames == 1
+        and gt.class_id.dtype == np.int64
+        and gt.num_future.dtype == np.int64
+        and pred.num_modes is None
+        and pred.profile_float32 is None
+        and pred.class_id.dtype == np.int64
+        and all(a.dtype == np.float64 for a in arrays)
+        and not (len(pred) and pred.frame.max() != 0)
+        and compat in COMPAT_MODES
+        and type(top_k) is int
+        and (top_k in (1, 5) if compat == "av2" else top_k >= 1)
+        and not (compat == "av2" and (k > FUTURE_STEPS or (top_k == 5 and k < 5)))
+    )
+
+
+def _fma_norms_match() -> bool:
+    """Whether `forecasting_kernels.norm2_scalar` gives numpy's `norm2` bit for bit on this CPU
+    and numpy build (values of every scale, signs, zeros, subnormals, near-ties)."""
+    rng = np.random.default_rng(0)
+    with np.errstate(over="ignore"):
+        return _norms_agree(rng)
+
+
+def _norms_agree(rng) -> bool:
+    v = rng.standard_normal((4096, 2)) * 10.0 ** rng.integers(-8, 8, (4096, 1))
+    v[:8] = [[0, 0], [-0.0, 0], [3, 4], [1e-310, 1e-310], [1e300, 1e-300], [0.1, 0.2], [-2.5, 0], [0, -1e-9]]
+    return bool(np.array_equal(norms2(v), norm2(v)))
 
 
 def _gt_profiles(xy, future, n, class_id) -> np.ndarray:
@@ -306,11 +402,10 @@ def _pair_errors(p: _Agents, g: _Agents, ep, eg, top_k: int, compat: str):
     return pair_errors(err, g.num_future[eg], np.ascontiguousarray(mode_ok[ep]), top_k != 1)
 
 
-def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m, compat, where):
+def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, g: _Agents, top_k, max_range_m, compat, where):
     k_max = pred.trajectories.shape[1]
     num_modes = np.full(len(pred), k_max, dtype=np.int64) if pred.num_modes is None else pred.num_modes.astype(np.int64)
     _check_modes(num_modes, top_k, compat, where)
-    g = _scored_ground_truth(gt, max_range_m)
     p = _scored_predictions(pred, gt, num_modes, max_range_m, compat)
     num_p = len(p.frame)
 
@@ -354,7 +449,10 @@ def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m,
         NUM_PROFILES,
         NUM_CLASSES,
     )
+    return _result(ap, ade, fde, num_gt, compat)
 
+
+def _result(ap, ade, fde, num_gt, compat) -> ForecastingResult:
     if compat == "av2":
         # The official round(np.mean(list of 4 APs), 3) per cell; np.mean over the last axis and
         # np.round give the same bits row by row (tested), NaN where there is no ground truth.
@@ -364,3 +462,6 @@ def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, top_k, max_range_m,
     else:
         map_f = np.mean(ap, axis=-1)
     return ForecastingResult(map_f=map_f, ade=ade, fde=fde, ap=ap, num_gt=num_gt, compat=compat)
+
+
+_FMA_NORMS = _fma_norms_match()  # else every metric runs as numpy's (the oracle)

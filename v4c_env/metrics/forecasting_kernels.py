@@ -10,9 +10,12 @@ av2 evaluator.
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
+from v4c_env.geometry import fma
 from v4c_env.summation import pairwise_sum
 
 
@@ -247,3 +250,229 @@ def score_cells(
             ade[s, c] = min(pairwise_sum(errors_a, 0, n) / n, max_displacement)
             fde[s, c] = min(pairwise_sum(errors_f, 0, n) / n, max_displacement)
     return ap, ade, fde, num_gt
+
+
+@numba.njit(cache=True)
+def norm2_scalar(x, y):
+    """The norm of one 2-vector as `np.vecdot` computes it on an FMA CPU (BLAS dot: x*x, then one
+    fused multiply-add); `forecasting_core` checks the identity at import before trusting it."""
+    return math.sqrt(fma(y, y, x * x))
+
+
+@numba.njit(cache=True)
+def norms2(v):
+    """(N,) `norm2_scalar` of each row of (N, 2) float64 v (the import-time check)."""
+    out = np.empty(v.shape[0])
+    for i in range(v.shape[0]):
+        out[i] = norm2_scalar(v[i, 0], v[i, 1])
+    return out
+
+
+@numba.njit(cache=True)
+def _pred_profile(traj, p, mode, px, py, threshold):
+    """The official trajectory_type of prediction p's mode (float64), as `forecasting_core`'s numpy."""
+    vx = (traj[p, mode, 0, 0] - px) / 0.5
+    vy = (traj[p, mode, 0, 1] - py) / 0.5
+    lx = px + 3.0 * vx
+    ly = py + 3.0 * vy
+    fx = traj[p, mode, traj.shape[2] - 1, 0]
+    fy = traj[p, mode, traj.shape[2] - 1, 1]
+    if norm2_scalar(fx - px, fy - py) < threshold:
+        return 0
+    if norm2_scalar(fx - lx, fy - ly) < threshold:
+        return 1
+    return 2
+
+
+@numba.njit(cache=True)
+def _gather(xy, traj, scores, cls, ego_xy, evaluated, max_range, av2, scalar, speed):
+    """The forecasts in range of a scored frame, in list order: (Q,) their rows, classes, top-scored
+    modes and false-positive cohorts (the profile of the top mode)."""
+    num_all, num_k, num_steps = traj.shape[0], traj.shape[1], traj.shape[2]
+    sel = np.empty(num_all, dtype=np.int64)
+    num_p = 0
+    if evaluated:
+        for i in range(num_all):
+            if norm2_scalar(xy[i, 0] - ego_xy[0], xy[i, 1] - ego_xy[1]) < max_range:
+                sel[num_p] = i
+                num_p += 1
+    p_cls = np.empty(num_p, dtype=np.int64)
+    top_mode = np.empty(num_p, dtype=np.int64)
+    fp_prof = np.empty(num_p, dtype=np.int64)
+    tol = num_k if av2 else num_steps
+    for q in range(num_p):
+        i = sel[q]
+        p_cls[q] = cls[i]
+        best = 0
+        for k in range(1, num_k):  # np.argmax: the first largest
+            if scores[i, k] > scores[i, best]:
+                best = k
+        top_mode[q] = best
+        threshold = 1 + scalar[tol] * speed[cls[i]]
+        fp_prof[q] = _pred_profile(traj, i, best, xy[i, 0], xy[i, 1], threshold)
+    return sel[:num_p], p_cls, top_mode, fp_prof
+
+
+@numba.njit(cache=True)
+def _priority(p_cls, p_det, av2):
+    """The official priority, as `np.lexsort((tie, -det, cls))`: by class, decreasing detection
+    score, ties the later forecast first (av2) or the earlier."""
+    num_p = p_cls.size
+    order = np.arange(num_p)
+    for a in range(1, num_p):
+        q = order[a]
+        b = a
+        while b > 0:
+            r = order[b - 1]
+            if p_cls[r] < p_cls[q] or (p_cls[r] == p_cls[q] and p_det[r] > p_det[q]):
+                break
+            if p_cls[r] == p_cls[q] and p_det[r] == p_det[q] and ((r > q) if av2 else (r < q)):
+                break
+            order[b] = r
+            b -= 1
+        order[b] = q
+    return order
+
+
+@numba.njit(cache=True)
+def _modes(scores, sel, top_mode, top_k, av2):
+    """(Q, Kc) the modes each forecast's pairs are scored with: its top mode (top_k 1), modes 0..4
+    (the official top 5), or its top_k best-scored (`np.argsort(-scores, kind="stable")`)."""
+    num_p, num_k = sel.size, scores.shape[1]
+    num_kc = 1 if top_k == 1 else (5 if av2 else min(top_k, num_k))
+    modes = np.empty((num_p, num_kc), dtype=np.int64)
+    rank = np.empty(num_k, dtype=np.int64)
+    for q in range(num_p):
+        if top_k == 1:
+            modes[q, 0] = top_mode[q]
+            continue
+        for k in range(num_k):
+            rank[k] = k
+        if not av2:
+            for a in range(1, num_k):
+                m = rank[a]
+                b = a
+                while b > 0 and -scores[sel[q], rank[b - 1]] > -scores[sel[q], m]:
+                    rank[b] = rank[b - 1]
+                    b -= 1
+                rank[b] = m
+        modes[q, :] = rank[:num_kc]
+    return modes
+
+
+@numba.njit(cache=True)
+def _edges(xy, sel, p_cls, g_cls, g_xy, max_dist):
+    """The candidate pairs (same class, closer than max_dist) of each forecast, nearest first, ties
+    by ground-truth index: edge_start (Q + 1,), eg (E,) int64 and ed (E,) float64 distances."""
+    num_p, num_g = sel.size, g_cls.size
+    edge_start = np.zeros(num_p + 1, dtype=np.int64)
+    eg = np.empty(num_p * num_g, dtype=np.int64)
+    ed = np.empty(num_p * num_g)
+    num_e = 0
+    for q in range(num_p):
+        i = sel[q]
+        first = num_e
+        for g in range(num_g):
+            if g_cls[g] != p_cls[q]:
+                continue
+            d = norm2_scalar(g_xy[g, 0] - xy[i, 0], g_xy[g, 1] - xy[i, 1])
+            if not d < max_dist:
+                continue
+            b = num_e
+            while b > first and ed[b - 1] > d:  # equal distances keep ground-truth order
+                ed[b] = ed[b - 1]
+                eg[b] = eg[b - 1]
+                b -= 1
+            ed[b] = d
+            eg[b] = g
+            num_e += 1
+        edge_start[q + 1] = num_e
+    return edge_start, eg[:num_e], ed[:num_e]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _frame_pair_errors(traj, sel, modes, edge_start, eg, g_future, g_num_future, best_of):
+    """`pair_errors` of the edges, the distances as `forecasting_core._pair_errors` takes them."""
+    num_e, num_kc, num_steps = eg.size, modes.shape[1], traj.shape[2]
+    err = np.empty((num_e, num_kc, num_steps))
+    e_num_future = np.empty(num_e, dtype=np.int64)
+    for q in range(sel.size):
+        i = sel[q]
+        for e in range(edge_start[q], edge_start[q + 1]):
+            g = eg[e]
+            e_num_future[e] = g_num_future[g]
+            for k in range(num_kc):
+                m = modes[q, k]
+                for s in range(num_steps):
+                    dx = g_future[g, s, 0] - traj[i, m, s, 0]
+                    err[e, k, s] = norm2_scalar(dx, g_future[g, s, 1] - traj[i, m, s, 1])
+    return pair_errors(err, e_num_future, np.ones((num_e, num_kc), dtype=np.bool_), best_of)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def frame_cells(
+    xy,
+    traj,
+    scores,
+    det,
+    cls,
+    ego_xy,
+    evaluated,
+    max_range,
+    g_cls,
+    g_xy,
+    g_future,
+    g_num_future,
+    g_profile,
+    top_k,
+    av2,
+    thresholds,
+    tp_threshold,
+    scalar,
+    speed,
+    recall_points,
+    max_displacement,
+    num_profiles,
+    num_classes,
+):
+    """Every cell of one frame's metric, from its forecasts and its scored ground truth: the
+    gathering, candidate pairs and pair errors of `forecasting_core` as loops, then `score_cells`.
+
+    Args:
+        xy (P, 2), traj (P, K, 6, 2), scores (P, K), det (P,) float64 and cls (P,) int64: the
+            frame's forecasts in list order, every mode existing.
+        ego_xy: (2,) the frame's ego; evaluated: whether the frame is scored; max_range: metres.
+        g_cls, g_num_future, g_profile (G,) int64, g_xy (G, 2), g_future (G, 6, 2) float64: the
+            frame's scored ground truth.
+        top_k: 1, or the best of top_k modes; av2: the official modes 0..4 for top_k 5 and the
+            official ties (else the top_k best-scored modes and ties to the earlier forecast).
+
+    Returns:
+        As `score_cells`.
+    """
+    sel, p_cls, top_mode, fp_prof = _gather(xy, traj, scores, cls, ego_xy, evaluated, max_range, av2, scalar, speed)
+    order = _priority(p_cls, det[sel], av2)
+    modes = _modes(scores, sel, top_mode, top_k, av2)
+    edge_start, eg, ed = _edges(xy, sel, p_cls, g_cls, g_xy, thresholds[thresholds.size - 1])
+    e_ade, e_fde = _frame_pair_errors(traj, sel, modes, edge_start, eg, g_future, g_num_future, top_k != 1)
+    return score_cells(
+        order,
+        p_cls,
+        fp_prof,
+        edge_start,
+        eg,
+        ed,
+        e_ade,
+        e_fde,
+        g_profile,
+        g_cls,
+        g_num_future,
+        thresholds,
+        tp_threshold,
+        scalar,
+        speed,
+        recall_points,
+        max_displacement,
+        num_profiles,
+        num_classes,
+    )
