@@ -104,3 +104,30 @@ def test_bad_scenes_are_rejected_with_the_field_named():
         Scene(**{**scene.__dict__, "timestamps_ns": np.zeros(3, dtype=np.int64)})
     with pytest.raises(ValueError, match="class_ids"):
         Scene(**{**scene.__dict__, "class_ids": np.array([99], dtype=np.int16)})
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.longdouble])
+def test_a_scene_of_another_float_dtype_is_widened_to_float64_and_runs_through_the_env(dtype):
+    import dataclasses
+
+    import gymnasium as gym
+
+    import v4c_env  # noqa: F401
+
+    t = 41
+    xy = np.zeros((t, 2, 2))
+    xy[:, 0, 0] = np.arange(t) * 0.5
+    xy[:, 1, 1] = 8.0
+    wide = make_scene(xy, np.ones((t, 2), bool))
+    narrow = dataclasses.replace(wide, boxes=wide.boxes.astype(dtype), velocities=wide.velocities.astype(dtype))
+    assert narrow.boxes.dtype == np.float64 and narrow.velocities.dtype == np.float64
+    np.testing.assert_array_equal(narrow.boxes, wide.boxes.astype(dtype).astype(np.float64))
+    rewards = []
+    for scene in (wide, narrow):
+        env = gym.make("V4CForecast-v0", scenes=(scene,), max_tracks=4, max_map_polylines=4)
+        obs, _ = env.reset(seed=0)
+        space = env.action_space
+        action = {"trajectories": np.zeros(space["trajectories"].shape, np.float32)}
+        action["scores"] = np.ones(space["scores"].shape, np.float32)
+        rewards.append(env.step(action)[1])
+    assert rewards[0] == rewards[1]  # the positions are exact in every dtype tried

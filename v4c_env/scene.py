@@ -167,7 +167,8 @@ class Scene:
         scene_id: the log id (AV2) or `synthetic-<split>-<index>`.
         city: city name (AV2) or `synthetic`.
         timestamps_ns: (num_sweeps,) int64, strictly increasing.
-        ego_translation: (num_sweeps, 3) float64, ego position in the city frame.
+        ego_translation: (num_sweeps, 3) float64 (any float dtype given is widened to float64, as are
+            the other float arrays), ego position in the city frame.
         ego_rotation: (num_sweeps, 3, 3) float64, city_R_ego.
         boxes: (num_sweeps, num_tracks, 7) float64, x, y, z (box centre), length, width, height, yaw;
             0 where not valid.
@@ -205,6 +206,12 @@ class Scene:
         _check("Scene.valid", self.valid, (t, n), "b")
         _check("Scene.visibility", self.visibility, (t, n), "iu")
         _check("Scene.class_ids", self.class_ids, (n,), "iu")
+        # The pipeline computes in float64 (its compiled kernels are typed for it): a float16/32 scene
+        # is widened once here rather than crash in a kernel or round differently from the oracle.
+        for name in ("ego_translation", "ego_rotation", "boxes", "velocities"):
+            value = getattr(self, name)
+            if value.dtype != np.float64:
+                object.__setattr__(self, name, value.astype(np.float64))
         if t == 0:
             raise ValueError(f"scene {self.scene_id}: no sweeps")
         if np.any(np.diff(self.timestamps_ns) <= 0):

@@ -38,14 +38,21 @@ def test_a_scene_played_again_reuses_its_truth_and_gives_the_same_outputs():
         np.testing.assert_array_equal(obs[key], obs_fresh[key])
 
 
-def test_the_truth_cache_keeps_at_most_scene_cache_scenes():
-    env = gym.make("V4CForecast-v0", **{**KWARGS, "num_scenes": 3, "scene_cache": 1})
+@pytest.mark.parametrize("scene_cache, kept", [(1, False), (2, True)])
+def test_the_truth_cache_keeps_the_last_scene_cache_scenes(scene_cache, kept):
+    # Given as a sequence, the scenes are the same objects on every reset: only the bound evicts.
+    source = gym.make("V4CForecast-v0", **KWARGS)
+    scenes = []
+    for i in range(2):
+        source.reset(seed=0, options={"scene_index": i})
+        scenes.append(source.unwrapped.scene)
+    env = gym.make("V4CForecast-v0", **{**KWARGS, "scenes": tuple(scenes), "scene_cache": scene_cache})
     env.reset(seed=0, options={"scene_index": 0})
     first = env.unwrapped.episode.truth
     env.reset(options={"scene_index": 1})
     env.reset(options={"scene_index": 0})
-    assert env.unwrapped.episode.truth is not first
-    assert env.unwrapped.episode.truth.gt_xy.shape == first.gt_xy.shape
+    assert (env.unwrapped.episode.truth is first) == kept
+    assert env.unwrapped.episode.scene is scenes[0]
 
 
 def test_episode_refuses_another_scenes_truth():

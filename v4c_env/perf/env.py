@@ -85,7 +85,7 @@ def run(steps: int = STEPS) -> dict:
     import gymnasium as gym
 
     import v4c_env  # noqa: F401
-    from baselines.forecasters import ConstantVelocityForecaster
+    from v4c_env.forecasters import load_forecaster
 
     affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     if affinity:
@@ -104,7 +104,11 @@ def run(steps: int = STEPS) -> dict:
             action["trajectories"] = obs["tracks"][:, -1, None, None, :2] + action["trajectories"] * 0.01
             return action
 
-        cv = ConstantVelocityForecaster(num_modes=space["scores"].shape[1])
+        cv = load_forecaster("cv")  # by its registered name: v4c_env imports no baselines module
+        if cv.num_modes != space["scores"].shape[1]:
+            raise ValueError(
+                f"the cv forecaster gives {cv.num_modes} modes, the default env takes {space['scores'].shape[1]}"
+            )
         results = {
             "random": _drive(env, random_policy, min(steps, 2000)),
             "constant_velocity": _drive(env, cv.predict, steps),
