@@ -130,14 +130,20 @@ def _transform(xy, ox, oy, subtract, r00, r01, r10, r11, add):
     less than x * r0j + y * r1j (tests hold it to numpy's matmul, within one ulp anywhere)."""
     out = np.empty_like(xy)
     for i in range(xy.shape[0]):
-        x, y = xy[i, 0], xy[i, 1]
-        if subtract:
-            x, y = x - ox, y - oy
-        a, b = fma(y, r10, x * r00), fma(y, r11, x * r01)
-        if add:
-            a, b = a + ox, b + oy
-        out[i, 0], out[i, 1] = a, b
+        out[i, 0], out[i, 1] = transform_point(xy[i, 0], xy[i, 1], ox, oy, subtract, r00, r01, r10, r11, add)
     return out
+
+
+@numba.njit(cache=True)
+def transform_point(x, y, ox, oy, subtract, r00, r01, r10, r11, add):
+    """One point of `_transform`, for kernels: `city_to_ego` of (x, y) is
+    `transform_point(x, y, ox, oy, True, *rotation_2d(yaw).ravel(), False)`, bit for bit."""
+    if subtract:
+        x, y = x - ox, y - oy
+    a, b = fma(y, r10, x * r00), fma(y, r11, x * r01)
+    if add:
+        a, b = a + ox, b + oy
+    return a, b
 
 
 @intrinsic

@@ -100,9 +100,10 @@ class V4CForecastEnv(gym.Env):
     ## Public accessors
 
     `scene`, `scene_count`, `episode` (the frozen `Episode` of the current reset: scene, detections,
-    frames, ground truth), `perception` (used from the next reset; `set_perception` changes it),
-    `frame_view()` (what `render` draws: a `FrameView` with the tracks, ground truth, map and
-    forecasts in the ego frame), `episode_ground_truth()`, `episode_predictions()`,
+    frames, ground truth), `current_frame` (the `FrameState` of the observation last returned),
+    `perception` (used from the next reset; `set_perception` changes it), `frame_view()` (what
+    `render` draws: a `FrameView` with the tracks, ground truth, map and forecasts in the ego
+    frame), `episode_ground_truth()`, `episode_predictions()`,
     `official_predictions()`, `episode_metrics()`.
 
     ## Rendering
@@ -168,6 +169,11 @@ class V4CForecastEnv(gym.Env):
     def episode(self) -> Episode | None:
         """The current episode's frozen data (scene, detections, frames, ground truth); None before reset."""
         return self._episode
+
+    @property
+    def current_frame(self) -> FrameState | None:
+        """The frame of the observation last returned (tracks, slots, their past); None before reset."""
+        return self._state
 
     def frame_view(self, answered: bool = True) -> FrameView | None:
         """The frame `render` draws, None before reset.

@@ -8,7 +8,7 @@ import numpy as np
 
 from v4c_env.env.config import FUTURE_10HZ, EnvConfig
 from v4c_env.env.episode import Episode, FrameState
-from v4c_env.geometry import FRAME_STRIDE, city_to_ego
+from v4c_env.geometry import FRAME_STRIDE, rotation_2d, transform_point
 from v4c_env.matching import STRATEGIES, match_all
 from v4c_env.scene import FUTURE_STEPS
 
@@ -36,50 +36,66 @@ def targets(config: EnvConfig, episode: Episode, state: FrameState) -> dict[str,
     candidates = np.flatnonzero(scene.valid[sweep] & (scene.visibility[sweep] > 0))
     gt_xy = episode.gt_xy[candidates, sweep : sweep + h]  # padded: index sweep + pad is now
     gt_valid = episode.gt_valid[candidates, sweep : sweep + h]
-
-    future, future_mask, f10, f10_mask = ground_truth_futures(config, episode, sweep, candidates)
-    ego_xy, ego_yaw = episode.ego_pose(sweep)
-    future = city_to_ego(future, ego_xy, ego_yaw) * future_mask[..., None]
-    f10 = city_to_ego(f10, ego_xy, ego_yaw) * f10_mask[..., None]
     matches = match_all(state.past_xy, state.history_valid, gt_xy, gt_valid, c.matching_threshold_m)
-    gt_index = np.stack([matches[strategy].gt_index for strategy in STRATEGIES])
-    distance = np.stack([matches[strategy].distance for strategy in STRATEGIES])
     t = empty_targets(c.max_tracks, len(STRATEGIES))
+    ego_xy, ego_yaw = episode.ego_pose(sweep)
+    r = rotation_2d(ego_yaw)
     _fill(
-        gt_index,
-        distance,
-        scene.class_ids[candidates].astype(np.int64),
-        future,
-        future_mask,
-        f10,
-        f10_mask,
+        np.stack([matches[strategy].gt_index for strategy in STRATEGIES]),
+        np.stack([matches[strategy].distance for strategy in STRATEGIES]),
+        candidates,
+        scene.class_ids.astype(np.int64, copy=False),
+        episode.frames.future_xy[sweep // FRAME_STRIDE],
+        episode.frames.num_future[sweep // FRAME_STRIDE],
+        episode.gt_xy,
+        episode.gt_valid,
+        sweep + h,
+        float(ego_xy[0]),
+        float(ego_xy[1]),
+        r[0, 0],
+        r[0, 1],
+        r[1, 0],
+        r[1, 1],
         *t.values(),
     )
     return {strategy: {name: value[k] for name, value in t.items()} for k, strategy in enumerate(STRATEGIES)}
 
 
 @numba.njit(cache=True)
-def _fill(gt_index, distance, gt_class, future, future_mask, f10, f10_mask, *t):
-    """Each strategy's targets from its (S, n) matches, in place into the arrays of `empty_targets`."""
-    matched, t_class, t_distance, t_future, t_future_mask, t_f10, t_f10_mask = t
+def _fill(gt_index, distance, objects, class_ids, future, num_future, gt_xy, gt_valid, later, ox, oy, *r_t):
+    """Each strategy's targets from its (S, n) matches to `objects` (n,), in place into the arrays
+    of `empty_targets`: the matched objects' futures of `ground_truth_futures` (the frame's
+    `future` (T, 6, 2) and `num_future` (T,); the padded `gt_xy`, `gt_valid` from index `later`),
+    moved into the ego frame (ego at ox, oy, rotation r00, r01, r10, r11) as `city_to_ego` does
+    and zeroed past their masks by the same multiplication."""
+    r00, r01, r10, r11 = r_t[0], r_t[1], r_t[2], r_t[3]
+    matched, t_class, t_distance, t_future, t_future_mask, t_f10, t_f10_mask = r_t[4:]
     for k in range(gt_index.shape[0]):
         for i in range(gt_index.shape[1]):
             g = gt_index[k, i]
             if g < 0:
                 continue
+            o = objects[g]
             matched[k, i] = True
-            t_class[k, i] = gt_class[g]
+            t_class[k, i] = class_ids[o]
             t_distance[k, i] = distance[k, i]
-            for step in range(future.shape[1]):
-                t_future[k, i, step, 0], t_future[k, i, step, 1] = future[g, step, 0], future[g, step, 1]
-                t_future_mask[k, i, step] = future_mask[g, step]
-            for step in range(f10.shape[1]):
-                t_f10[k, i, step, 0], t_f10[k, i, step, 1] = f10[g, step, 0], f10[g, step, 1]
-                t_f10_mask[k, i, step] = f10_mask[g, step]
+            for step in range(t_future.shape[2]):
+                keep = step < num_future[o]
+                a, b = transform_point(future[o, step, 0], future[o, step, 1], ox, oy, True, r00, r01, r10, r11, False)
+                t_future[k, i, step, 0], t_future[k, i, step, 1] = a * keep, b * keep
+                t_future_mask[k, i, step] = keep
+            alive = True
+            for step in range(t_f10.shape[2]):
+                alive = alive and gt_valid[o, later + step]
+                x, y = gt_xy[o, later + step, 0], gt_xy[o, later + step, 1]
+                a, b = transform_point(x, y, ox, oy, True, r00, r01, r10, r11, False)
+                t_f10[k, i, step, 0], t_f10[k, i, step, 1] = a * alive, b * alive
+                t_f10_mask[k, i, step] = alive
 
 
 def ground_truth_futures(config: EnvConfig, episode: Episode, sweep: int, objects: np.ndarray):
-    """City-frame futures of scene `objects` from `sweep` (a frame's sweep).
+    """City-frame futures of scene `objects` from `sweep` (a frame's sweep): what `targets` gathers
+    for the matched objects in its kernel, in numpy (the tests' oracle).
 
     2 Hz: the protocol's (visible at each frame, stopping at the first gap), (n, 6, 2) and mask. 10 Hz:
     the annotated boxes of the next 30 sweeps, stopping at the first sweep without one, (n, 30, 2) and
