@@ -82,3 +82,44 @@ def test_other_inputs_take_the_numpy_path_with_its_errors():
     with pytest.raises(ValueError, match="top_k=5"):
         core.evaluate_scored(pred, truth, 5, "av2")
     _same(core.evaluate_scored(pred, truth, 1, "av2"), core.evaluate_arrays(pred, gt, 1, 50, "av2"))
+
+
+def _episode(rng, num_frames, num_k, ties):
+    """Several frames in one GroundTruthAgents / PredictionArrays (frame order), some unscored."""
+    preds, gts = [], []
+    for _ in range(num_frames):
+        pred, gt = _frame(rng, int(rng.integers(0, 25)), int(rng.integers(0, 25)), num_k, 40.0, ties)
+        preds.append(pred)
+        gts.append(gt)
+    g_frame = np.concatenate([np.full(len(g.frame), f, np.int64) for f, g in enumerate(gts)])
+    gt = GroundTruthAgents(
+        frame=g_frame,
+        **{
+            name: np.concatenate([getattr(g, name) for g in gts])
+            for name in ("class_id", "xy", "ego_xy", "future_xy", "num_future", "frame_ego_xy", "frame_evaluated")
+        },
+    )
+    pred = PredictionArrays(
+        frame=np.concatenate([np.full(len(p.frame), f, np.int64) for f, p in enumerate(preds)]),
+        **{
+            name: np.concatenate([getattr(p, name) for p in preds])
+            for name in ("trajectories", "mode_scores", "detection_scores", "class_id", "xy")
+        },
+    )
+    return pred, gt
+
+
+@pytest.mark.parametrize("compat, top_k", [("av2", 5), ("av2", 1), ("fixed", 2)])
+def test_compiled_episode_is_the_numpy_metric(compat, top_k):
+    rng = np.random.default_rng(7 + top_k)
+    for case in range(30):
+        pred, gt = _episode(rng, int(rng.integers(1, 12)), 6, ties=case % 2 == 0)
+        truth = core.score_truth(gt, 50)
+        assert core._frame_kernel_applies(pred, truth, top_k, compat)
+        _same(core.evaluate_scored(pred, truth, top_k, compat), core.evaluate_arrays(pred, gt, top_k, 50, compat))
+    pred, gt = _episode(rng, 6, 6, ties=False)
+    truth = core.score_truth(gt, 50)
+    assert len(np.unique(pred.frame)) > 1
+    unsorted = dataclasses.replace(pred, frame=pred.frame[::-1].copy())
+    assert not core._frame_kernel_applies(unsorted, truth, top_k, compat)
+    _same(core.evaluate_scored(unsorted, truth, top_k, compat), core.evaluate_arrays(unsorted, gt, top_k, 50, compat))

@@ -105,20 +105,24 @@ class ScoredTruth:
     ground_truth: GroundTruthAgents
     max_range_m: float
     agents: _Agents
+    frame_start: np.ndarray  # (F + 1,) int64: the agents of frame f are frame_start[f]..frame_start[f + 1]
 
 
 def score_truth(ground_truth: GroundTruthAgents, max_range_m: float = 50) -> ScoredTruth:
     """`ground_truth` scored for `evaluate_scored` with this range (as `evaluate_arrays` would)."""
     check_options(5, max_range_m, "av2")
-    return ScoredTruth(ground_truth, float(max_range_m), _scored_ground_truth(ground_truth, float(max_range_m)))
+    agents = _scored_ground_truth(ground_truth, float(max_range_m))
+    start = np.searchsorted(agents.frame, np.arange(ground_truth.num_frames + 1)).astype(np.int64)
+    return ScoredTruth(ground_truth, float(max_range_m), agents, start)
 
 
 def evaluate_scored(
     predictions: PredictionArrays, truth: ScoredTruth, top_k: int = 5, compat: str = "av2"
 ) -> ForecastingResult:
     """`evaluate_arrays(predictions, truth.ground_truth, top_k, truth.max_range_m, compat)`, the
-    same cells, with the ground truth scored beforehand. One frame of float64 forecasts with every
-    mode (the environment's step) runs as one compiled kernel (`forecasting_kernels.frame_cells`)."""
+    same cells, with the ground truth scored beforehand. Float64 forecasts with every mode, in frame
+    order (the environment's step and episode) run as one compiled kernel
+    (`forecasting_kernels.frame_cells`)."""
     gt = truth.ground_truth
     if not _frame_kernel_applies(predictions, truth, top_k, compat):
         check_options(top_k, truth.max_range_m, compat)
@@ -133,9 +137,11 @@ def evaluate_scored(
         predictions.mode_scores,
         predictions.detection_scores,
         predictions.class_id,
-        gt.frame_ego_xy[0],
-        bool(gt.frame_evaluated[0]),
+        predictions.frame,
+        gt.frame_ego_xy,
+        gt.frame_evaluated,
         truth.max_range_m,
+        truth.frame_start,
         g.cls,
         g.xy,
         g.future,
@@ -156,26 +162,34 @@ def evaluate_scored(
 
 
 def _frame_kernel_applies(pred: PredictionArrays, truth: ScoredTruth, top_k, compat) -> bool:
-    """Whether `frame_cells` computes these cells: one frame, float64 arrays, every mode existing,
-    valid options (anything else, errors included, takes the numpy path)."""
+    """Whether `frame_cells` computes these cells: float64 arrays, every mode existing, forecasts
+    in frame order, valid options (anything else, errors included, takes the numpy path)."""
     k = pred.trajectories.shape[1]
     gt = truth.ground_truth
     arrays = (pred.xy, pred.trajectories, pred.mode_scores, pred.detection_scores, gt.xy, gt.future_xy, gt.frame_ego_xy)
     return (
         _FMA_NORMS
-        and gt.num_frames == 1
         and gt.class_id.dtype == np.int64
         and gt.num_future.dtype == np.int64
         and pred.num_modes is None
         and pred.profile_float32 is None
         and pred.class_id.dtype == np.int64
         and all(a.dtype == np.float64 for a in arrays)
-        and not (len(pred) and pred.frame.max() != 0)
+        and pred.frame.dtype == np.int64
+        and _in_frame_order(pred.frame, gt.num_frames)
         and compat in COMPAT_MODES
         and type(top_k) is int
         and (top_k in (1, 5) if compat == "av2" else top_k >= 1)
         and not (compat == "av2" and (k > FUTURE_STEPS or (top_k == 5 and k < 5)))
     )
+
+
+def _in_frame_order(frame: np.ndarray, num_frames: int) -> bool:
+    if len(frame) == 0:
+        return True
+    if num_frames == 1:  # one frame: all must be 0
+        return frame[0] == 0 and frame[-1] == 0 and not frame.any()
+    return frame[0] >= 0 and frame[-1] < num_frames and not (np.diff(frame) < 0).any()
 
 
 def _fma_norms_match() -> bool:

@@ -285,17 +285,17 @@ def _pred_profile(traj, p, mode, px, py, threshold):
 
 
 @numba.njit(cache=True)
-def _gather(xy, traj, scores, cls, ego_xy, evaluated, max_range, av2, scalar, speed):
-    """The forecasts in range of a scored frame, in list order: (Q,) their rows, classes, top-scored
-    modes and false-positive cohorts (the profile of the top mode)."""
+def _gather(xy, traj, scores, cls, frame, ego_xy, evaluated, max_range, av2, scalar, speed):
+    """The forecasts of scored frames in range of their frame's ego, in list order: (Q,) their
+    rows, classes, top-scored modes and false-positive cohorts (the profile of the top mode)."""
     num_all, num_k, num_steps = traj.shape[0], traj.shape[1], traj.shape[2]
     sel = np.empty(num_all, dtype=np.int64)
     num_p = 0
-    if evaluated:
-        for i in range(num_all):
-            if norm2_scalar(xy[i, 0] - ego_xy[0], xy[i, 1] - ego_xy[1]) < max_range:
-                sel[num_p] = i
-                num_p += 1
+    for i in range(num_all):
+        f = frame[i]
+        if evaluated[f] and norm2_scalar(xy[i, 0] - ego_xy[f, 0], xy[i, 1] - ego_xy[f, 1]) < max_range:
+            sel[num_p] = i
+            num_p += 1
     p_cls = np.empty(num_p, dtype=np.int64)
     top_mode = np.empty(num_p, dtype=np.int64)
     fp_prof = np.empty(num_p, dtype=np.int64)
@@ -315,23 +315,12 @@ def _gather(xy, traj, scores, cls, ego_xy, evaluated, max_range, av2, scalar, sp
 
 @numba.njit(cache=True)
 def _priority(p_cls, p_det, av2):
-    """The official priority, as `np.lexsort((tie, -det, cls))`: by class, decreasing detection
-    score, ties the later forecast first (av2) or the earlier."""
+    """The official priority, `np.lexsort((tie, -det, cls))` as stable sorts by each key in turn:
+    by class, decreasing detection score, ties the later forecast first (av2) or the earlier."""
     num_p = p_cls.size
-    order = np.arange(num_p)
-    for a in range(1, num_p):
-        q = order[a]
-        b = a
-        while b > 0:
-            r = order[b - 1]
-            if p_cls[r] < p_cls[q] or (p_cls[r] == p_cls[q] and p_det[r] > p_det[q]):
-                break
-            if p_cls[r] == p_cls[q] and p_det[r] == p_det[q] and ((r > q) if av2 else (r < q)):
-                break
-            order[b] = r
-            b -= 1
-        order[b] = q
-    return order
+    order = np.arange(num_p)[::-1].copy() if av2 else np.arange(num_p)
+    order = order[np.argsort(-p_det[order], kind="mergesort")]
+    return order[np.argsort(p_cls[order], kind="mergesort")]
 
 
 @numba.njit(cache=True)
@@ -361,18 +350,22 @@ def _modes(scores, sel, top_mode, top_k, av2):
 
 
 @numba.njit(cache=True)
-def _edges(xy, sel, p_cls, g_cls, g_xy, max_dist):
-    """The candidate pairs (same class, closer than max_dist) of each forecast, nearest first, ties
-    by ground-truth index: edge_start (Q + 1,), eg (E,) int64 and ed (E,) float64 distances."""
-    num_p, num_g = sel.size, g_cls.size
+def _edges(xy, frame, sel, p_cls, g_start, g_cls, g_xy, max_dist):
+    """The candidate pairs (same frame and class, closer than max_dist) of each forecast, nearest
+    first, ties by ground-truth index: edge_start (Q + 1,), eg (E,) int64, ed (E,) float64
+    distances; the ground truth of frame f is g_start[f]..g_start[f + 1]."""
+    num_p = sel.size
+    size = 0
+    for q in range(num_p):
+        size += g_start[frame[sel[q]] + 1] - g_start[frame[sel[q]]]
     edge_start = np.zeros(num_p + 1, dtype=np.int64)
-    eg = np.empty(num_p * num_g, dtype=np.int64)
-    ed = np.empty(num_p * num_g)
+    eg = np.empty(size, dtype=np.int64)
+    ed = np.empty(size)
     num_e = 0
     for q in range(num_p):
         i = sel[q]
         first = num_e
-        for g in range(num_g):
+        for g in range(g_start[frame[i]], g_start[frame[i] + 1]):
             if g_cls[g] != p_cls[q]:
                 continue
             d = norm2_scalar(g_xy[g, 0] - xy[i, 0], g_xy[g, 1] - xy[i, 1])
@@ -416,9 +409,11 @@ def frame_cells(
     scores,
     det,
     cls,
+    frame,
     ego_xy,
     evaluated,
     max_range,
+    g_start,
     g_cls,
     g_xy,
     g_future,
@@ -435,25 +430,28 @@ def frame_cells(
     num_profiles,
     num_classes,
 ):
-    """Every cell of one frame's metric, from its forecasts and its scored ground truth: the
-    gathering, candidate pairs and pair errors of `forecasting_core` as loops, then `score_cells`.
+    """Every cell of the metric, from forecasts and their scored ground truth: the gathering,
+    candidate pairs and pair errors of `forecasting_core` as loops, then `score_cells`.
 
     Args:
-        xy (P, 2), traj (P, K, 6, 2), scores (P, K), det (P,) float64 and cls (P,) int64: the
-            frame's forecasts in list order, every mode existing.
-        ego_xy: (2,) the frame's ego; evaluated: whether the frame is scored; max_range: metres.
+        xy (P, 2), traj (P, K, 6, 2), scores (P, K), det (P,) float64, cls and frame (P,) int64:
+            the forecasts, frames non-decreasing, every mode existing.
+        ego_xy: (F, 2) each frame's ego; evaluated: (F,) whether it is scored; max_range: metres.
+        g_start: (F + 1,) int64, the ground truth of frame f is g_start[f]..g_start[f + 1];
         g_cls, g_num_future, g_profile (G,) int64, g_xy (G, 2), g_future (G, 6, 2) float64: the
-            frame's scored ground truth.
+            scored ground truth.
         top_k: 1, or the best of top_k modes; av2: the official modes 0..4 for top_k 5 and the
             official ties (else the top_k best-scored modes and ties to the earlier forecast).
 
     Returns:
         As `score_cells`.
     """
-    sel, p_cls, top_mode, fp_prof = _gather(xy, traj, scores, cls, ego_xy, evaluated, max_range, av2, scalar, speed)
+    sel, p_cls, top_mode, fp_prof = _gather(
+        xy, traj, scores, cls, frame, ego_xy, evaluated, max_range, av2, scalar, speed
+    )
     order = _priority(p_cls, det[sel], av2)
     modes = _modes(scores, sel, top_mode, top_k, av2)
-    edge_start, eg, ed = _edges(xy, sel, p_cls, g_cls, g_xy, thresholds[thresholds.size - 1])
+    edge_start, eg, ed = _edges(xy, frame, sel, p_cls, g_start, g_cls, g_xy, thresholds[thresholds.size - 1])
     e_ade, e_fde = _frame_pair_errors(traj, sel, modes, edge_start, eg, g_future, g_num_future, top_k != 1)
     return score_cells(
         order,
