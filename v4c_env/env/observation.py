@@ -13,7 +13,7 @@ from gymnasium import spaces
 
 from v4c_env.env.config import FEATURES, MAP_TYPES, EnvConfig
 from v4c_env.env.episode import Episode, FrameState, MapArrays
-from v4c_env.geometry import SWEEP_HZ, city_to_ego, norm2, wrap_scalar
+from v4c_env.geometry import SWEEP_HZ, city_to_ego, norm2, rotation_2d, transform_point, wrap_scalar
 from v4c_env.perception.tracker import SweepTracks, Tracker
 from v4c_env.taxonomy import NUM_CLASSES
 
@@ -66,32 +66,25 @@ def observe(config: EnvConfig, episode: Episode, state: FrameState) -> dict:
     c = config
     h = c.history_steps
     ego_xy, ego_yaw = episode.ego_pose(state.sweep)
+    pose = _pose(ego_xy, ego_yaw)
     slots = state.slots
     n = len(slots)
     tracks = state.tracks
-
     obs_tracks = np.zeros((c.max_tracks, h, len(FEATURES)), np.float32)
     mask = np.zeros((c.max_tracks, h), np.int8)
-    if n:
-        obs_tracks[:n] = features(state.history_boxes, state.history_valid, ego_xy, ego_yaw)
-        mask[:n] = state.history_valid
     valid = np.zeros(c.max_tracks, np.int8)
-    valid[:n] = 1
     cls = np.zeros(c.max_tracks, np.int64)
-    cls[:n] = tracks.class_ids[slots]
     score = np.zeros(c.max_tracks, np.float32)
-    score[:n] = np.clip(tracks.scores[slots], 0, 1)
     ids = np.zeros(c.max_tracks, np.int64)
-    ids[:n] = tracks.track_ids[slots]
-
+    if n:
+        _features(np.ascontiguousarray(state.history_boxes, dtype=np.float64), state.history_valid, *pose, obs_tracks)
+        _slot_fields(
+            state.history_valid, slots, tracks.class_ids, tracks.scores, tracks.track_ids, mask, valid, cls, score, ids
+        )
+    ego = np.zeros((h, len(FEATURES)), np.float32)
+    ego_mask = np.zeros(h, np.int8)
     scene = episode.scene
-    sweeps = state.sweep - h + 1 + np.arange(h)
-    ego_valid = sweeps >= 0
-    s = np.clip(sweeps, 0, None)
-    ego_box = np.zeros((1, h, 7))
-    ego_box[0, :, :3] = scene.ego_translation[s]
-    ego_box[0, :, 3:6] = EGO_SIZE_M
-    ego_box[0, :, 6] = scene.ego_yaw[s]
+    _ego_features(scene.ego_translation, scene.ego_yaw, state.sweep, np.array(EGO_SIZE_M), *pose, ego, ego_mask)
     obs = {
         "tracks": obs_tracks,
         "tracks_mask": mask,
@@ -99,12 +92,47 @@ def observe(config: EnvConfig, episode: Episode, state: FrameState) -> dict:
         "track_class": cls,
         "track_score": score,
         "track_id": ids,
-        "ego": features(ego_box, ego_valid[None], ego_xy, ego_yaw)[0],
-        "ego_mask": ego_valid.astype(np.int8),
+        "ego": ego,
+        "ego_mask": ego_mask,
     }
     if c.include_map:
         obs.update(map_near(c, episode.map, ego_xy, ego_yaw))
     return obs
+
+
+def _pose(ego_xy: np.ndarray, ego_yaw: float) -> tuple:
+    """The ego pose as the compiled helpers take it: x, y, yaw and `rotation_2d(yaw)`'s entries."""
+    r = rotation_2d(ego_yaw)
+    return float(ego_xy[0]), float(ego_xy[1]), float(ego_yaw), r[0, 0], r[0, 1], r[1, 0], r[1, 1]
+
+
+@numba.njit(cache=True)
+def _slot_fields(history_valid, slots, class_ids, scores, track_ids, mask, valid, cls, score, ids):
+    """The per-slot fields of the observation, in place (scores clipped to [0, 1])."""
+    for i in range(slots.size):
+        t = slots[i]
+        for k in range(history_valid.shape[1]):
+            mask[i, k] = history_valid[i, k]
+        valid[i] = 1
+        cls[i] = class_ids[t]
+        score[i] = min(max(scores[t], 0.0), 1.0)
+        ids[i] = track_ids[t]
+
+
+@numba.njit(cache=True)
+def _ego_features(translation, yaw, sweep, size, ox, oy, ego_yaw, r00, r01, r10, r11, out, out_mask):
+    """The ego's features over the history ending at `sweep` (masked before sweep 0), in place."""
+    h = out_mask.size
+    boxes = np.zeros((1, h, 7))
+    valid = np.zeros((1, h), dtype=np.bool_)
+    for k in range(h):
+        s = max(sweep - h + 1 + k, 0)
+        valid[0, k] = sweep - h + 1 + k >= 0
+        out_mask[k] = valid[0, k]
+        boxes[0, k, 0], boxes[0, k, 1], boxes[0, k, 2] = translation[s, 0], translation[s, 1], translation[s, 2]
+        boxes[0, k, 3], boxes[0, k, 4], boxes[0, k, 5] = size[0], size[1], size[2]
+        boxes[0, k, 6] = yaw[s]
+    _features(boxes, valid, ox, oy, ego_yaw, r00, r01, r10, r11, out.reshape((1, h, out.shape[1])))
 
 
 def map_near(config: EnvConfig, arrays: MapArrays, ego_xy: np.ndarray, ego_yaw: float) -> dict:
@@ -153,30 +181,33 @@ def _nearest_polylines(points, centre, radius, ego_x, ego_y, radius_m):
 def features(boxes: np.ndarray, valid: np.ndarray, ego_xy: np.ndarray, ego_yaw: float) -> np.ndarray:
     """(n, h, 8) float32 FEATURES from (n, h, 7) city-frame boxes and (n, h) validity; velocity by
     backward differences at 10 Hz (0 where the previous step is missing); 0 where not valid."""
-    xy = city_to_ego(boxes[..., :2], ego_xy, ego_yaw)
-    return _features(np.ascontiguousarray(boxes, dtype=np.float64), valid, xy, float(ego_yaw))
+    out = np.zeros(valid.shape + (8,), dtype=np.float32)
+    _features(np.ascontiguousarray(boxes, dtype=np.float64), valid, *_pose(ego_xy, ego_yaw), out)
+    return out
 
 
 @numba.njit(cache=True)
-def _features(boxes, valid, xy, ego_yaw):
-    """`features` from the ego-frame centres xy (n, h, 2), computed per step."""
+def _features(boxes, valid, ox, oy, ego_yaw, r00, r01, r10, r11, out):
+    """`features` into the zeros of out (n, h, 8), the centres moved to the ego frame as
+    `city_to_ego` does (`transform_point`), computed per step."""
     n, h = valid.shape
-    out = np.zeros((n, h, 8), dtype=np.float32)
     bound = POSITION_BOUND_M
     for i in range(n):
+        px, py = 0.0, 0.0
         for k in range(h):
-            if not valid[i, k]:
-                continue
-            row = (
-                xy[i, k, 0],
-                xy[i, k, 1],
-                wrap_scalar(boxes[i, k, 6] - ego_yaw),
-                (xy[i, k, 0] - xy[i, k - 1, 0]) * _SWEEP_HZ if k > 0 and valid[i, k - 1] else 0.0,
-                (xy[i, k, 1] - xy[i, k - 1, 1]) * _SWEEP_HZ if k > 0 and valid[i, k - 1] else 0.0,
-                boxes[i, k, 3],
-                boxes[i, k, 4],
-                boxes[i, k, 5],
-            )
-            for f in range(8):
-                out[i, k, f] = min(max(row[f], -bound), bound)
-    return out
+            x, y = transform_point(boxes[i, k, 0], boxes[i, k, 1], ox, oy, True, r00, r01, r10, r11, False)
+            previous = k > 0 and valid[i, k - 1]
+            if valid[i, k]:
+                row = (
+                    x,
+                    y,
+                    wrap_scalar(boxes[i, k, 6] - ego_yaw),
+                    (x - px) * _SWEEP_HZ if previous else 0.0,
+                    (y - py) * _SWEEP_HZ if previous else 0.0,
+                    boxes[i, k, 3],
+                    boxes[i, k, 4],
+                    boxes[i, k, 5],
+                )
+                for f in range(8):
+                    out[i, k, f] = min(max(row[f], -bound), bound)
+            px, py = x, y
