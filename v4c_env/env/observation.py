@@ -13,7 +13,7 @@ from gymnasium import spaces
 
 from v4c_env.env.config import FEATURES, MAP_TYPES, EnvConfig
 from v4c_env.env.episode import Episode, FrameState, MapArrays
-from v4c_env.geometry import SWEEP_HZ, city_to_ego, norm2, rotation_2d, transform_point, wrap_scalar
+from v4c_env.geometry import SWEEP_HZ, norm2, rotation_2d, transform_point, wrap_scalar
 from v4c_env.perception.tracker import SweepTracks, Tracker
 from v4c_env.taxonomy import NUM_CLASSES
 
@@ -145,11 +145,22 @@ def map_near(config: EnvConfig, arrays: MapArrays, ego_xy: np.ndarray, ego_yaw: 
         near = _nearest_polylines(
             arrays.points, arrays.centre, arrays.radius, float(ego_xy[0]), float(ego_xy[1]), float(c.map_radius_m)
         )[: c.max_map_polylines]
-        k = len(near)
-        out_points[:k] = city_to_ego(arrays.points[near], ego_xy, ego_yaw)
-        out_mask[:k] = arrays.mask[near]
-        out_type[:k] = arrays.types[near]
+        _fill_map(
+            arrays.points, arrays.mask, arrays.types, near, *_pose(ego_xy, ego_yaw), out_points, out_mask, out_type
+        )
     return {"map": out_points, "map_mask": out_mask, "map_type": out_type}
+
+
+@numba.njit(cache=True)
+def _fill_map(points, mask, types, near, ox, oy, ego_yaw, r00, r01, r10, r11, out_points, out_mask, out_type):
+    """Polylines `near` of the map into the first rows of the outputs, ego frame (as `city_to_ego`)."""
+    for j in range(near.size):
+        i = near[j]
+        for k in range(points.shape[1]):
+            x, y = transform_point(points[i, k, 0], points[i, k, 1], ox, oy, True, r00, r01, r10, r11, False)
+            out_points[j, k, 0], out_points[j, k, 1] = x, y
+            out_mask[j, k] = mask[i, k]
+        out_type[j] = types[i]
 
 
 @numba.njit(cache=True)
