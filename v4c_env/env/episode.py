@@ -71,6 +71,7 @@ class SceneTruth:
             the scene's track centres track-major, padded before and after, so that the past window
             of sweep s is [s, s + history_steps) and its 10 Hz future follows it.
         map: the resampled map (None without include_map).
+        ego_yaw: (num_sweeps,) the scene's `ego_yaw` (a property that computes it from the rotations).
     """
 
     scene: Scene
@@ -83,6 +84,7 @@ class SceneTruth:
     gt_xy: np.ndarray
     gt_valid: np.ndarray
     map: MapArrays | None
+    ego_yaw: np.ndarray
 
     @staticmethod
     def of(scene: Scene, config: EnvConfig, map_cache: MapArrays | None = None) -> SceneTruth:
@@ -116,8 +118,10 @@ class SceneTruth:
         gt_xy.flags.writeable = gt_valid.flags.writeable = False
         scored = score_truth(ground_truth, config.max_range_m)
         frame_scored = tuple(score_truth(gt, config.max_range_m) for gt in frame_gt)
+        ego_yaw = scene.ego_yaw
+        ego_yaw.flags.writeable = False
         return SceneTruth(
-            scene, frames, last_frame, ground_truth, frame_gt, scored, frame_scored, gt_xy, gt_valid, scene_map
+            scene, frames, last_frame, ground_truth, frame_gt, scored, frame_scored, gt_xy, gt_valid, scene_map, ego_yaw
         )
 
 
@@ -171,7 +175,7 @@ class Episode:
 
     def ego_pose(self, sweep: int) -> tuple[np.ndarray, float]:
         """The ego's (2,) city position and yaw at `sweep`."""
-        return self.scene.ego_translation[sweep, :2], float(self.scene.ego_yaw[sweep])
+        return self.scene.ego_translation[sweep, :2], float(self.truth.ego_yaw[sweep])
 
 
 @dataclass(frozen=True)

@@ -84,7 +84,7 @@ def observe(config: EnvConfig, episode: Episode, state: FrameState) -> dict:
     ego = np.zeros((h, len(FEATURES)), np.float32)
     ego_mask = np.zeros(h, np.int8)
     scene = episode.scene
-    _ego_features(scene.ego_translation, scene.ego_yaw, state.sweep, np.array(EGO_SIZE_M), *pose, ego, ego_mask)
+    _ego_features(scene.ego_translation, episode.truth.ego_yaw, state.sweep, np.array(EGO_SIZE_M), *pose, ego, ego_mask)
     obs = {
         "tracks": obs_tracks,
         "tracks_mask": mask,
