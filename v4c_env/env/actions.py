@@ -3,6 +3,7 @@ becomes: the frame's forecasts in the city frame, as the forecasting metric take
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from gymnasium import spaces
 
@@ -25,6 +26,7 @@ def action_space(config: EnvConfig) -> spaces.Dict:
 
 
 def _as_array(action: dict, name: str, shape: tuple) -> np.ndarray:
+    """action[name] as a float64 array of `shape` (a copy), or a ValueError naming the field."""
     value = action[name]
     if not isinstance(value, np.ndarray):
         try:
@@ -35,9 +37,6 @@ def _as_array(action: dict, name: str, shape: tuple) -> np.ndarray:
         raise ValueError(f"action['{name}'] has shape {value.shape}, expected {shape}")
     if value.dtype.kind != "f":
         raise ValueError(f"action['{name}'] has dtype {value.dtype}, expected float32 or float64")
-    if not np.isfinite(value).all():
-        slot = int(np.argwhere(~np.isfinite(value))[0][0])
-        raise ValueError(f"action['{name}'] contains NaN or infinity (track slot {slot})")
     return value.astype(np.float64)
 
 
@@ -50,6 +49,35 @@ def check_action(config: EnvConfig, action, live: int) -> tuple[np.ndarray, np.n
         raise ValueError(f"action must be a dict with keys ['scores', 'trajectories'], got {got}")
     trajectories = _as_array(action, "trajectories", (c.max_tracks, c.num_modes, FUTURE_STEPS, 2))
     scores = _as_array(action, "scores", (c.max_tracks, c.num_modes))
+    if not _values_ok(trajectories.reshape(c.max_tracks, -1), scores, float(c.trajectory_bound_m), live):
+        _raise_value_error(c, trajectories, scores, live)
+    return trajectories, scores
+
+
+@numba.njit(cache=True)
+def _values_ok(trajectories, scores, bound, live):
+    """Whether every value passes `_raise_value_error`'s checks (one pass, no temporaries)."""
+    for i in range(trajectories.shape[0]):
+        for v in trajectories[i]:
+            if not abs(v) <= bound:  # NaN fails too
+                return False
+        positive = False
+        for v in scores[i]:
+            if not (0.0 <= v <= 1 + 1e-6):
+                return False
+            positive |= v > 0
+        if i < live and not positive:
+            return False
+    return True
+
+
+def _raise_value_error(config: EnvConfig, trajectories: np.ndarray, scores: np.ndarray, live: int) -> None:
+    """The ValueError of the first check the values fail, naming the field and the first bad slot."""
+    c = config
+    for name, value in (("trajectories", trajectories), ("scores", scores)):
+        if not np.isfinite(value).all():
+            slot = int(np.argwhere(~np.isfinite(value))[0][0])
+            raise ValueError(f"action['{name}'] contains NaN or infinity (track slot {slot})")
     if (np.abs(trajectories) > c.trajectory_bound_m).any():
         slot = int(np.argwhere(np.abs(trajectories) > c.trajectory_bound_m)[0][0])
         raise ValueError(
@@ -62,9 +90,7 @@ def check_action(config: EnvConfig, action, live: int) -> tuple[np.ndarray, np.n
         slot = int(np.argwhere(scores < 0)[0][0])
         raise ValueError(f"action['scores'] is negative (track slot {slot})")
     dead = np.flatnonzero(~(scores[:live] > 0).any(axis=1))
-    if dead.size:
-        raise ValueError(f"action['scores'] are all zero for live track slot {int(dead[0])}")
-    return trajectories, scores
+    raise ValueError(f"action['scores'] are all zero for live track slot {int(dead[0])}")
 
 
 def frame_predictions(
