@@ -10,9 +10,14 @@ rounded figure. Distances use `np.vecdot`, which calls the same BLAS dot kernel 
 in the last bit); per-agent errors are summed left to right as `np.mean` does for six values; AP,
 the cell means and the rounding to 3 decimals call the same numpy functions on the same arrays.
 
-Speed. Gathering, candidate pairs (closer than the largest threshold; a spatial hash for many
-frames at once) and the pair errors are vectorised; the greedy matching, which is sequential in
-score order, and the AP, ADE and FDE of every cell are plain compiled loops (`forecasting_kernels`).
+Speed. In `evaluate_arrays`, gathering, candidate pairs (closer than the largest threshold; a
+spatial hash for many frames at once) and the pair errors are vectorised; the greedy matching, which
+is sequential in score order, and the AP, ADE and FDE of every cell are plain compiled loops
+(`forecasting_kernels`). `evaluate_scored` (the environment's reward and episode metrics) takes the
+ground truth scored once (`score_truth`) and, for float64 forecasts in frame order, runs everything
+as one compiled kernel (`forecasting_kernels.frame_cells`); its distances are sqrt(fma(y, y, x*x)),
+what `np.vecdot` computes on an FMA CPU, and a probe at import checks that on this machine (else the
+numpy path runs; it stays the kernel's test oracle).
 """
 
 from __future__ import annotations
@@ -177,6 +182,7 @@ def _frame_kernel_applies(pred: PredictionArrays, truth: ScoredTruth, top_k, com
         and all(a.dtype == np.float64 for a in arrays)
         and pred.frame.dtype == np.int64
         and _in_frame_order(pred.frame, gt.num_frames)
+        and k >= 1
         and compat in COMPAT_MODES
         and type(top_k) is int
         and (top_k in (1, 5) if compat == "av2" else top_k >= 1)

@@ -11,7 +11,9 @@ evaluator (1 at the largest size), with the garbage collector off while timing (
 `official` is `av2.evaluation.forecasting.eval.evaluate` on
 deep copies (it mutates its inputs; the copy is not timed), `v4c` is `v4c_env.metrics.forecasting.
 evaluate` on the same dicts (conversion included), `v4c_arrays` is `evaluate_arrays` on arrays built
-beforehand (what the environment calls). Each run also checks that every cell agrees.
+beforehand (the environment calls `evaluate_scored`, the same cells with the ground truth scored once
+per scene and, for its float64 forecasts, one compiled kernel; tests/metrics/test_forecasting_frame.py
+holds it to `evaluate_arrays`). Each run also checks that every cell agrees.
 """
 
 from __future__ import annotations
