@@ -6,8 +6,10 @@ AB3DMOT tracker, the map), driven by random and by constant-velocity actions. Re
 second of `step()` alone and with the episode resets counted in (a reset simulates the perception
 of a whole scene; wall clock, and per second of process CPU time, which other jobs on a shared machine
 do not inflate), the time of one reset, and the resident memory the environment adds after
-10,000 steps. Another row drives the same scenes with `include_targets=False` (evaluation and
-benchmark runs, which need no finetuning targets), and the last one the default env, where every
+10,000 steps. Each row starts after one untimed episode (the first call of each compiled kernel loads
+it from numba's cache, or compiles it on a first run: seconds, once). Another row drives the same
+scenes with `include_targets=False` (evaluation and benchmark runs, which need no finetuning
+targets), and the last one the default env, where every
 reset draws a new synthetic scene, generated (the on-disk scene cache off: a first run's cost).
 """
 
@@ -37,6 +39,13 @@ def _drive(env, policy, steps: int) -> dict:
     cpu_time = 0.0  # step + reset, process CPU time: what a loaded machine does not inflate
     resets = 0
     detections = []
+    # One untimed episode first: the compiled kernels load (or, on an empty numba cache, compile)
+    # at their first call, a one-time cost that is not the env's speed.
+    obs, _ = env.reset(seed=0)
+    done = False
+    while not done:
+        obs, _, terminated, truncated, _ = env.step(policy(obs))
+        done = terminated or truncated
     obs, _ = env.reset(seed=0)
     for _ in range(steps):
         action = policy(obs)
