@@ -62,7 +62,7 @@ def shared_errors(scene: Scene, config: PerceptionConfig, rng: np.random.Generat
     cls = scene.class_ids.astype(np.int64)
     (latent,) = _ar1(rng, scene.num_sweeps, [((scene.num_tracks,), config.miss_correlation)])
     rate = config.confusion_share * confusion_rate(config, cls)
-    confused = _markov(rng, shape, rate[None, :], config.confusion_exit)
+    confused = markov(rng, shape, rate[None, :], config.confusion_exit)
     pick = rng.random(scene.num_tracks)
     alternative = np.array(
         [
@@ -117,7 +117,7 @@ def _ar1(rng: np.random.Generator, num_steps: int, processes: list[tuple[tuple, 
     return [block.reshape(num_steps, *shape) for block, (shape, _) in zip(blocks, processes)]
 
 
-def _markov(rng: np.random.Generator, shape: tuple, p_on: np.ndarray, p_off: float) -> np.ndarray:
+def markov(rng: np.random.Generator, shape: tuple, p_on: np.ndarray, p_off: float) -> np.ndarray:
     """(T, N) bool two-state chains along axis 0, started from their stationary law.
 
     p_on: per-sweep probability of switching on, broadcastable to (T, N); p_off: of switching off.
@@ -210,13 +210,13 @@ def simulate_model(
         * CLASS_YAW_AMBIGUITY_BY_ID[box_cls]
     )
     # Sparse objects show no clear front or back: flips start more often with fewer points.
-    flipped = _markov(rng, (T, N), config.yaw_flip_rate * nl * 4.0 * sparse_grid, config.yaw_flip_exit)
+    flipped = markov(rng, (T, N), config.yaw_flip_rate * nl * 4.0 * sparse_grid, config.yaw_flip_exit)
     yaw = wrap_angle(yaw_true + sigma_yaw * e_yaw[td, nd] + np.pi * flipped[td, nd])
 
     # --- classification ---------------------------------------------------------------------
     # Models trained on the same data confuse the same objects: a shared chain plus their own.
     own_rate = (1.0 - config.confusion_share) * confusion_rate(config, cls)
-    confused_grid = shared.confused | _markov(rng, (T, N), own_rate[None, :], config.confusion_exit)
+    confused_grid = shared.confused | markov(rng, (T, N), own_rate[None, :], config.confusion_exit)
     confused = confused_grid[td, nd]
     alternative = shared.alternative
     label = np.where(confused, alternative[nd], box_cls)
@@ -290,7 +290,7 @@ def _clutter(
             alive = alive[rng.random(len(alive)) >= death]
         count = rng.poisson(rate)
         if count:
-            births.append((t, _draw_clutter_births(rng, count)))
+            births.append((t, draw_clutter_births(rng, count)))
             alive = np.concatenate([alive, np.arange(num_born, num_born + count)])
             num_born += count
         live.append(alive)
@@ -308,13 +308,13 @@ def _clutter(
     return RawDetections(sweep, boxes, classes[ids].astype(np.int16), scores, np.full(len(ids), -1, dtype=np.int32))
 
 
-def _draw_clutter_births(rng: np.random.Generator, count: int) -> tuple[np.ndarray, ...]:
+def draw_clutter_births(rng: np.random.Generator, count: int) -> tuple[np.ndarray, ...]:
     """The random numbers of `count` new clutter objects, in their draw order (see `_clutter_objects`).
 
     Uniforms on [low, high) are drawn as `random()` and mapped later, which is how
     Generator.uniform makes them (low + (high - low) * random()): the along-side position and the
     class, adjacent in the stream, then come from one call. The side is drawn as a float32 uniform
-    (see `_side_of_ring`), which costs a fraction of Generator.integers's overhead.
+    (see `side_of_ring`), which costs a fraction of Generator.integers's overhead.
     """
     radius = rng.random(count)  # Chebyshev radius
     side_u = rng.random(count, dtype=np.float32)  # side of the square ring
@@ -329,15 +329,15 @@ def _clutter_objects(
     scene: Scene, config: PerceptionConfig, model: DetectorModel, births: list[tuple[int, tuple]]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Boxes (B, 7, city frame), class ids (B,) and score logits (B,) of the clutter born in
-    `births`: (sweep, `_draw_clutter_births` draws) in birth order."""
+    `births`: (sweep, `draw_clutter_births` draws) in birth order."""
     if not births:
         return np.zeros((0, 7)), np.zeros(0, dtype=np.int64), np.zeros(0)
     radius, side_u, along_u, class_u, log_size, yaw_u, logit_noise = (
         np.concatenate(column) for column in zip(*(draws for _, draws in births))
     )
-    side = _side_of_ring(side_u)
-    along = _uniform(along_u, -1.0, 1.0)
-    yaw = _uniform(yaw_u, -np.pi, np.pi)
+    side = side_of_ring(side_u)
+    along = uniform(along_u, -1.0, 1.0)
+    yaw = uniform(yaw_u, -np.pi, np.pi)
     xy_ego = _clutter_positions(radius, side, along, model.range_m, config.clutter_range_power)
     near = np.linalg.norm(xy_ego, axis=1) < CLUTTER_MIN_RANGE_M
     xy_ego[near] = np.sign(xy_ego[near] + 1e-9) * CLUTTER_MIN_RANGE_M
@@ -356,12 +356,12 @@ def _clutter_objects(
     return boxes, cls, config.clutter_score_logit + 0.7 * logit_noise
 
 
-def _uniform(u: np.ndarray, low: float, high: float) -> np.ndarray:
+def uniform(u: np.ndarray, low: float, high: float) -> np.ndarray:
     """Uniforms on [low, high) from `random()` draws `u`, with Generator.uniform's arithmetic."""
     return low + (high - low) * u
 
 
-def _side_of_ring(u: np.ndarray) -> np.ndarray:
+def side_of_ring(u: np.ndarray) -> np.ndarray:
     """int64 in 0..3 from float32 `random()` draws: what Generator.integers(0, 4) gives for the
     same 32-bit draws (both keep their top bits: Lemire's method for a power of 2 the top 2,
     a float32 uniform the top 24, exactly, so 4 * u truncates to the top 2)."""

@@ -111,7 +111,7 @@ def test_markov_equals_the_loop_free_numpy_chains(seed, num_steps, n, p_off):
     for rates in (p_on, p_on[:1]):  # per sweep, or one row for every sweep as for the confusion
         u = np.random.default_rng(seed + 1).random((num_steps, n))
         got = kernels.markov(u, rates, p_off)
-        want = oracle._markov(np.random.default_rng(seed + 1), (num_steps, n), rates, p_off)
+        want = oracle.markov(np.random.default_rng(seed + 1), (num_steps, n), rates, p_off)
         np.testing.assert_array_equal(got, want)
 
 
@@ -199,11 +199,11 @@ def test_clutter_draws_are_the_numpy_draws():
                     alive = alive[b.random(len(alive)) >= 0.2]
                 count = b.poisson(rate)
                 if count:
-                    radius, side_u, along, class_u, log_size, yaw_u, noise = oracle._draw_clutter_births(b, count)
+                    radius, side_u, along, class_u, log_size, yaw_u, noise = oracle.draw_clutter_births(b, count)
                     side, along, yaw = (
-                        oracle._side_of_ring(side_u),
-                        oracle._uniform(along, -1.0, 1.0),
-                        oracle._uniform(yaw_u, -np.pi, np.pi),
+                        oracle.side_of_ring(side_u),
+                        oracle.uniform(along, -1.0, 1.0),
+                        oracle.uniform(yaw_u, -np.pi, np.pi),
                     )
                     want_births.append((np.full(count, t), radius, side, along, class_u, log_size, yaw, noise))
                     alive = np.concatenate([alive, np.arange(born, born + count)])
