@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
+from hand_cases import STEPS, agent, cell, check_against_official, good_case, gt_frames, path, ts  # noqa: E402
 from oracle_cases import max_cell_difference, official, random_case  # noqa: E402
 
 from v4c_env.metrics import forecasting as F  # noqa: E402
@@ -25,81 +26,9 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, assume, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-STEPS = np.arange(1, 7)[:, None] * 0.5
-
 
 def _av2():
     return pytest.importorskip("av2.evaluation.forecasting.eval", reason="the av2 extra is not installed")
-
-
-# ------------------------------------------------------------------------------------------------
-# Small official-format builders for hand cases
-# ------------------------------------------------------------------------------------------------
-
-
-def gt_frames(tracks: dict, num_frames: int, ego=(0.0, 0.0), log="log") -> dict:
-    """tracks: {track_id: (name, {frame: (x, y)})} -> {log: [frame, ...]}."""
-    frames = []
-    for f in range(num_frames):
-        rows = [(tid, name, pos[f]) for tid, (name, pos) in tracks.items() if f in pos]
-        n = len(rows)
-        frames.append(
-            {
-                "translation_m": np.array([[x, y, 0.0] for _, _, (x, y) in rows]).reshape(n, 3),
-                "size": np.ones((n, 3)),
-                "yaw": np.zeros(n),
-                "velocity_m_per_s": np.zeros((n, 3)),
-                "label": np.array([CATEGORIES.index(name) for _, name, _ in rows], dtype=np.int64),
-                "name": np.array([name for _, name, _ in rows], dtype=str).reshape(n),
-                "track_id": np.array([tid for tid, _, _ in rows], dtype=str).reshape(n),
-                "ego_translation_m": np.tile([ego[0], ego[1], 0.0], (n, 1)),
-                "timestamp_ns": ts(f),
-                "seq_id": log,
-            }
-        )
-    return {log: frames}
-
-
-def ts(f: int) -> int:
-    return 10**9 + 500_000_000 * f
-
-
-def agent(xy, modes, scores=None, det=1.0, name="REGULAR_VEHICLE"):
-    modes = np.asarray(modes, dtype=np.float64).reshape(-1, 6, 2)
-    k = len(modes)
-    return {
-        "prediction_m": modes,
-        "score": np.full(k, 1.0 / k) if scores is None else np.asarray(scores, dtype=np.float64),
-        "detection_score": det,
-        "current_translation_m": np.asarray(xy, dtype=np.float64),
-        "name": name,
-    }
-
-
-def path(points, k=None):
-    """(6, 2) trajectory from a list of up to 6 points, padded with the last one."""
-    pts = [tuple(p) for p in points]
-    pts += [pts[-1]] * (6 - len(pts))
-    return np.array(pts, dtype=np.float64)
-
-
-def cell(result, profile, name="REGULAR_VEHICLE"):
-    return result.cells[profile][name]
-
-
-def check_against_official(preds, gt, top_k=5):
-    if "av2" not in sys.modules:
-        try:
-            import av2.evaluation.forecasting.eval  # noqa: F401
-        except ImportError:
-            return
-    # The official code needs every ground-truth frame in the predictions (KeyError otherwise);
-    # ours reads a missing one as no forecast.
-    full = {log: {f["timestamp_ns"]: [] for f in frames} for log, frames in gt.items()}
-    for log, frames in preds.items():
-        full[log].update(frames)
-    ref = official(full, gt, top_k, 50)
-    assert max_cell_difference(evaluate(preds, gt, top_k=top_k).cells, ref) <= 1e-9
 
 
 # ------------------------------------------------------------------------------------------------
@@ -552,137 +481,6 @@ def test_fixed_does_not_round():
 
 
 # ------------------------------------------------------------------------------------------------
-# Bad input
-# ------------------------------------------------------------------------------------------------
-
-
-def _good():
-    tracks = {"A": ("REGULAR_VEHICLE", {f: (10.0, 0.0) for f in range(3)})}
-    gt = gt_frames(tracks, 3)
-    preds = {"log": {ts(0): [agent((10, 0), [path([(10, 0)])] * 5), agent((12, 0), [path([(12, 0)])] * 5)]}}
-    return preds, gt
-
-
-def _mutate(fn):
-    preds, gt = _good()
-    fn(preds, gt)
-    return preds, gt
-
-
-A1 = lambda p: p["log"][ts(0)][1]  # noqa: E731  the second agent of frame 0
-
-BAD_PREDICTIONS = {
-    "missing key": lambda p, g: A1(p).pop("score"),
-    "prediction_m not (K, 6, 2)": lambda p, g: A1(p).update(prediction_m=np.zeros((5, 5, 2))),
-    "prediction_m 2-D": lambda p, g: A1(p).update(prediction_m=np.zeros((6, 2))),
-    "score not (K,)": lambda p, g: A1(p).update(score=np.ones(4)),
-    "K = 0": lambda p, g: A1(p).update(prediction_m=np.zeros((0, 6, 2)), score=np.zeros(0)),
-    "NaN coordinate": lambda p, g: A1(p)["prediction_m"].__setitem__((2, 3, 1), np.nan),
-    "infinite coordinate": lambda p, g: A1(p)["current_translation_m"].__setitem__(0, np.inf),
-    "NaN score": lambda p, g: A1(p)["score"].__setitem__(0, np.nan),
-    "infinite detection score": lambda p, g: A1(p).update(detection_score=float("inf")),
-    "string detection score": lambda p, g: A1(p).update(detection_score="0.5"),
-    "array detection score": lambda p, g: A1(p).update(detection_score=np.ones(2)),
-    "unknown class": lambda p, g: A1(p).update(name="SPACESHIP"),
-    "3-D current translation": lambda p, g: A1(p).update(current_translation_m=np.zeros(3)),
-    "float16": lambda p, g: A1(p).update(prediction_m=A1(p)["prediction_m"].astype(np.float16)),
-    "agent not a dict": lambda p, g: p["log"][ts(0)].__setitem__(1, [1, 2, 3]),
-}
-
-
-@pytest.mark.parametrize("case", list(BAD_PREDICTIONS))
-def test_bad_predictions_name_the_agent(case):
-    preds, gt = _mutate(BAD_PREDICTIONS[case])
-    with pytest.raises(ValueError, match=rf"log log timestamp {ts(0)} agent 1\b"):
-        evaluate(preds, gt)
-
-
-def test_bad_frames_and_containers():
-    preds, gt = _good()
-    with pytest.raises(ValueError, match=rf"log log timestamp {ts(9)}"):
-        evaluate({"log": {ts(9): []}}, gt)
-    with pytest.raises(ValueError, match="log other"):
-        evaluate({"other": {ts(0): []}}, gt)
-    with pytest.raises(ValueError, match="predictions must be a dict"):
-        evaluate([1, 2], gt)
-    with pytest.raises(ValueError, match="expected a list of agents"):
-        evaluate({"log": {ts(0): "agents"}}, gt)
-    with pytest.raises(ValueError, match="compat"):
-        evaluate(preds, gt, compat="v1")
-    with pytest.raises(ValueError, match="max_range_m"):
-        evaluate(preds, gt, max_range_m=float("nan"))
-
-
-BAD_GROUND_TRUTH = {
-    "missing key": (lambda g: g["log"][1].pop("track_id"), "frame 1: missing keys"),
-    "unknown class": (lambda g: g["log"][1]["name"].__setitem__(0, "SPACESHI"), "box 0: unknown category"),
-    "NaN translation": (lambda g: g["log"][1]["translation_m"].__setitem__((0, 0), np.nan), "NaN"),
-    "wrong shape": (lambda g: g["log"][1].update(translation_m=np.zeros(3)), "translation_m must be"),
-    "repeated timestamp": (lambda g: g["log"][1].update(timestamp_ns=ts(0)), "repeated timestamp"),
-    "not a list": (lambda g: g.update(log="frames"), "expected a list of frames"),
-    "frame not a dict": (lambda g: g["log"].__setitem__(1, None), "frame 1: expected a dict"),
-    "float32 translation": (
-        lambda g: g["log"][1].update(translation_m=g["log"][1]["translation_m"].astype(np.float32)),
-        "expected float64",
-    ),
-}
-
-
-@pytest.mark.parametrize("case", list(BAD_GROUND_TRUTH))
-def test_bad_ground_truth(case):
-    preds, gt = _good()
-    fn, message = BAD_GROUND_TRUTH[case]
-    fn(gt)
-    with pytest.raises(ValueError, match=message):
-        evaluate({}, gt)
-
-
-def test_lenient_containers():
-    """Object arrays of agents (as the official filters leave them), numpy timestamps, np.str_ names,
-    a log without frames, and a missing frame (no forecast there) all read as the obvious thing."""
-    preds, gt = _good()
-    ref = evaluate(preds, gt)
-    agents = preds["log"][ts(0)]
-    for a in agents:
-        a["name"] = np.str_(a["name"])
-    arr = np.empty(len(agents), dtype=object)
-    arr[:] = agents
-    alt = {"log": {np.int64(ts(0)): arr}, "empty": {}}
-    gt["empty"] = []
-    assert max_cell_difference(evaluate(alt, gt).cells, ref.cells) == 0.0
-    assert evaluate({}, gt).map_f[0, CATEGORIES.index("REGULAR_VEHICLE")] == 0.0
-
-
-def test_unscored_av2_categories_are_ignored_like_the_official():
-    preds, gt = _good()
-    gt["log"][0]["name"] = np.array(["ANIMAL"])
-    r = evaluate(preds, gt)
-    assert r.num_gt.sum() == 1  # frame 1's box only
-    check_against_official(preds, gt)
-
-
-def test_prediction_arrays_validation():
-    good = dict(
-        frame=np.zeros(2, dtype=np.int64),
-        trajectories=np.zeros((2, 5, 6, 2)),
-        mode_scores=np.ones((2, 5)),
-        detection_scores=np.ones(2),
-        class_id=np.zeros(2, dtype=np.int64),
-        xy=np.zeros((2, 2)),
-    )
-    F.PredictionArrays(**good)
-    for key, value, message in (
-        ("trajectories", np.zeros((2, 5, 5, 2)), "trajectories"),
-        ("trajectories", np.zeros((2, 0, 6, 2)), "K = 0"),
-        ("mode_scores", np.ones((2, 4)), "mode_scores"),
-        ("class_id", np.array([0, 26]), "prediction 1: class_id"),
-        ("xy", np.array([[0.0, 0.0], [np.nan, 0.0]]), "prediction 1: xy"),
-    ):
-        with pytest.raises(ValueError, match=message):
-            F.PredictionArrays(**{**good, key: value})
-
-
-# ------------------------------------------------------------------------------------------------
 # Command line
 # ------------------------------------------------------------------------------------------------
 
@@ -692,7 +490,7 @@ def test_cli_evaluate_json_and_errors(tmp_path, capsys):
 
     from v4c_env.cli import main
 
-    preds, gt = _good()
+    preds, gt = good_case()
     p, g = tmp_path / "p.pkl", tmp_path / "gt.pkl"
     p.write_bytes(pickle.dumps(preds))
     g.write_bytes(pickle.dumps(gt))
