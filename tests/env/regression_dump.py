@@ -3,7 +3,9 @@ arrays, so that a refactor of the environment can be checked to change nothing.
 
 `python tests/env/regression_dump.py` rewrites the golden file from the current code (only do that when
 an output is meant to change, and say why in the commit); `test_regression.py` compares against it.
-The golden file was written before the environment was split into `v4c_env/env/` (issue 12).
+The golden file was first written before the environment was split into `v4c_env/env/` (issue 12),
+and rewritten once since, when the detector began drawing its error processes over each object's
+annotated span only (new random draws, the same error laws; the perception report stayed in its bands).
 """
 
 from __future__ import annotations

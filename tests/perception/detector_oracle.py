@@ -1,8 +1,9 @@
 """The plain-numpy detector (the pre-numba code of v4c_env/perception/detector.py and ensemble.py):
 the oracle that the compiled kernels of detector_kernels.py must equal bit for bit.
 
-`detect_scene`, `shared_errors` and `simulate_model` make the Generator calls of the detector's
-vectorised version (the clutter's one call per sweep and variable from Python), in the same order;
+`detect_scene`, `shared_errors` and `simulate_model` make the detector's Generator calls (the
+clutter's as one call per sweep and variable from Python), in the same order, and run the error
+processes on (T, N) grids: the AR(1) recursion as one loop over time, the chains loop-free;
 `ensemble_sweeps` and `close_pairs` are the vectorised ensembling and the k-d tree pair search.
 """
 
@@ -32,9 +33,13 @@ from v4c_env.perception.detector import (
     GHOST_SAME_CLASS_PROB,
     RawDetections,
     SharedErrors,
+    Spans,
     accumulated_points,
     confusion_rate,
     detection_probability,
+    flip_start,
+    object_spans,
+    stationary_on,
 )
 from v4c_env.scene import Scene
 
@@ -59,10 +64,14 @@ def detect_scene(scene: Scene, config: PerceptionConfig, rng: np.random.Generato
 def shared_errors(scene: Scene, config: PerceptionConfig, rng: np.random.Generator) -> SharedErrors:
     """Draw the error processes the models share for `scene`."""
     shape = (scene.num_sweeps, scene.num_tracks)
+    spans = object_spans(scene.valid)
     cls = scene.class_ids.astype(np.int64)
-    (latent,) = _ar1(rng, scene.num_sweeps, [((scene.num_tracks,), config.miss_correlation)])
+    eps = rng.standard_normal((len(spans.flat), 1))
+    latent = ar1(on_grid(eps, spans, shape), spans, np.array([config.miss_correlation]))[:, 0]
     rate = config.confusion_share * confusion_rate(config, cls)
-    confused = markov(rng, shape, rate[None, :], config.confusion_exit)
+    u = on_grid(rng.random(len(spans.flat)), spans, shape)
+    first = stationary_on(rate, config.confusion_exit)
+    confused = markov(u, np.broadcast_to(rate, shape), config.confusion_exit, spans, first)
     pick = rng.random(scene.num_tracks)
     alternative = np.array(
         [
@@ -71,7 +80,7 @@ def shared_errors(scene: Scene, config: PerceptionConfig, rng: np.random.Generat
         ],
         dtype=np.int64,
     )
-    return SharedErrors(latent, confused, alternative)
+    return SharedErrors(spans, latent, confused, alternative)
 
 
 class Geometry:
@@ -98,49 +107,55 @@ class Geometry:
         self.neighbours[t, n] = np.bincount(np.concatenate([i, j]), minlength=len(t))
 
 
-def _ar1(rng: np.random.Generator, num_steps: int, processes: list[tuple[tuple, float]]) -> list[np.ndarray]:
-    """Stationary unit-variance AR(1) processes along axis 0: one (num_steps, *shape) array per
-    (shape, rho) of `processes`, their innovations drawn from `rng` one process after the other.
+def on_grid(values: np.ndarray, spans: Spans, shape: tuple) -> np.ndarray:
+    """(T, N, ...) the per-cell `values` (S, ...) of `spans` placed at their (sweep, track), 0 elsewhere."""
+    grid = np.zeros((math.prod(shape), *values.shape[1:]), dtype=values.dtype)
+    grid[spans.flat] = values
+    return grid.reshape(*shape, *values.shape[1:])
 
-    The processes run side by side through one recursion (rho per column): one Python loop over
-    time for all of them, with the same draws and arithmetic as one recursion each.
-    """
-    sizes = [math.prod(shape) for shape, _ in processes]
-    eps = np.concatenate([rng.standard_normal((num_steps, size)) for size in sizes], axis=1)
-    rho = np.repeat([rho for _, rho in processes], sizes)
+
+def _chain_starts(spans: Spans, shape: tuple) -> np.ndarray:
+    """(T, N) bool: True where no span continues from the previous sweep (a process starts afresh)."""
+    inside = on_grid(np.ones(len(spans.flat), dtype=bool), spans, shape)
+    starts = np.ones(shape, dtype=bool)
+    starts[1:] = ~(inside[1:] & inside[:-1])
+    return starts
+
+
+def ar1(eps: np.ndarray, spans: Spans, rho: np.ndarray) -> np.ndarray:
+    """(S, M) stationary unit-variance AR(1) processes in time over each object's span, from their
+    innovations on the grid `eps` (T, N, M), one Python loop over time, rho (M,) per column."""
+    starts = _chain_starts(spans, eps.shape[:2])
     # The innovations, to which the recursion adds the memory in place.
     out = np.sqrt(1.0 - rho * rho) * eps
-    out[0] = eps[0]
-    for t in range(1, num_steps):
-        out[t] += rho * out[t - 1]
-    blocks = np.split(out, np.cumsum(sizes)[:-1], axis=1)
-    return [block.reshape(num_steps, *shape) for block, (shape, _) in zip(blocks, processes)]
+    out[starts] = eps[starts]
+    for t in range(1, eps.shape[0]):
+        go = ~starts[t]
+        out[t, go] += rho * out[t - 1, go]
+    return out.reshape(-1, eps.shape[2])[spans.flat]
 
 
-def markov(rng: np.random.Generator, shape: tuple, p_on: np.ndarray, p_off: float) -> np.ndarray:
-    """(T, N) bool two-state chains along axis 0, started from their stationary law.
-
-    p_on: per-sweep probability of switching on, broadcastable to (T, N); p_off: of switching off.
-    """
-    p_on = np.broadcast_to(np.clip(p_on, 0.0, 1.0), shape)
-    u = rng.random(shape)
-    denom = p_on[0] + p_off
-    stationary = np.divide(p_on[0], denom, out=np.zeros(shape[1:]), where=denom > 0)
+def markov(u: np.ndarray, p_on: np.ndarray, p_off: float, spans: Spans, p_first: np.ndarray) -> np.ndarray:
+    """(S,) bool two-state chains in time over each object's span, from uniforms on the grid `u`
+    (T, N): on at the span's first sweep with probability p_first (N,), then switching on with
+    p_on (T, N) per sweep (clipped to [0, 1]) and off with p_off."""
+    p_on = np.clip(p_on, 0.0, 1.0)
+    starts = _chain_starts(spans, u.shape)
     # A step is state[t] = (u[t] >= p_off) if state[t - 1] else (u[t] < p_on[t]). Where the two
     # tests agree, the new state is their answer whatever the old one was (a reset); where only the
     # second holds, the state flips; otherwise it stays. So each state is its last reset's value,
     # flipped once per flip since, which needs no loop over time: with parity[t] the parity of the
-    # flips up to t, state[t] = value[l] ^ parity[l] ^ parity[t] for the last reset l <= t.
+    # flips up to t, state[t] = value[l] ^ parity[l] ^ parity[t] for the last reset l <= t. A
+    # chain's start is a reset to its first draw.
     stay_on = u >= p_off
     switch_on = u < p_on
-    reset = stay_on == switch_on
-    reset[0] = True
-    value = stay_on.copy()
-    value[0] = u[0] < stationary
+    reset = (stay_on == switch_on) | starts
+    value = np.where(starts, u < p_first, stay_on)
     parity = np.logical_xor.accumulate(switch_on & ~stay_on, axis=0)
-    steps = np.arange(shape[0], dtype=np.int32).reshape((-1,) + (1,) * (len(shape) - 1))
+    steps = np.arange(u.shape[0], dtype=np.int32)[:, None]
     last_reset = np.maximum.accumulate(np.where(reset, steps, 0), axis=0)
-    return np.take_along_axis(value ^ parity, last_reset, axis=0) ^ parity
+    state = np.take_along_axis(value ^ parity, last_reset, axis=0) ^ parity
+    return state.reshape(-1)[spans.flat]
 
 
 def simulate_model(
@@ -164,6 +179,29 @@ def simulate_model(
     fp = config.effective_false_positives * model.false_positive_scale
     nl = config.noise_level
 
+    # Every error process is drawn over the objects' spans only; the per-cell ones (score, ghost)
+    # only for the boxes output and the ghosts.
+    spans = shared.spans
+    S = len(spans.flat)
+    rho_miss, rho_loc = config.miss_correlation, config.localization_correlation
+    eps = on_grid(rng.standard_normal((S, 8)), spans, (T, N))
+    errors = on_grid(ar1(eps, spans, np.array([rho_miss] + [rho_loc] * 7)), spans, (T, N))
+    own, e_centre, e_size, e_yaw = errors[..., 0], errors[..., 1:4], errors[..., 4:7], errors[..., 7]
+    chain_u = rng.random((2, S))
+    sparse_grid = 1.0 / np.sqrt(1.0 + points)
+    # Sparse objects show no clear front or back: flips start more often with fewer points.
+    flip_rate = config.yaw_flip_rate * nl * 4.0 * sparse_grid
+    flip_first = flip_start(config, spans, flip_rate)
+    flipped = markov(on_grid(chain_u[0], spans, (T, N)), flip_rate, config.yaw_flip_exit, spans, flip_first)
+    flipped = on_grid(flipped, spans, (T, N))
+    # Models trained on the same data confuse the same objects: a shared chain plus their own.
+    own_rate = (1.0 - config.confusion_share) * confusion_rate(config, cls)
+    own_first = stationary_on(own_rate, config.confusion_exit)
+    own_u = on_grid(chain_u[1], spans, (T, N))
+    own_confused = markov(own_u, np.broadcast_to(own_rate, (T, N)), config.confusion_exit, spans, own_first)
+    confused_grid = on_grid(shared.confused | own_confused, spans, (T, N))
+    miss_latent = on_grid(shared.miss_latent, spans, (T, N))
+
     # --- misses -----------------------------------------------------------------------------
     in_grid = (
         scene.valid
@@ -171,23 +209,16 @@ def simulate_model(
         & (np.abs(geometry.ego_xyz[..., 1]) < model.range_m)
     )
     p_detect = detection_probability(config, model, cls[None, :], points, r, geometry.neighbours)
-    # The model's own miss latent, then its centre, size and yaw errors (time-correlated).
-    rho_miss, rho_loc = config.miss_correlation, config.localization_correlation
-    own, e_centre, e_size, e_yaw = _ar1(
-        rng, T, [((N,), rho_miss), ((N, 3), rho_loc), ((N, 3), rho_loc), ((N,), rho_loc)]
-    )
     share = config.model_miss_share
-    latent = np.sqrt(share) * shared.miss_latent + np.sqrt(1.0 - share) * own
+    latent = np.sqrt(share) * miss_latent + np.sqrt(1.0 - share) * own
     detected = in_grid & (ndtr(latent) < p_detect)
 
-    # Every error process is drawn for every (sweep, track), which keeps the random stream fixed,
-    # but evaluated only where the model outputs a box: at (td, nd), sweep-major (np.nonzero's order).
+    # Evaluated where the model outputs a box: at (td, nd), sweep-major (np.nonzero's order).
     td, nd = np.nonzero(detected)
     box_cls = cls[nd]
     box_points = points[td, nd]
     # Range enters every error term as (r / 50 m) ** range_power.
     far = (r[td, nd] / 50.0) ** config.range_power
-    sparse_grid = 1.0 / np.sqrt(1.0 + points)
     sparse = sparse_grid[td, nd]
 
     # --- localisation -----------------------------------------------------------------------
@@ -209,20 +240,16 @@ def simulate_model(
         * (config.yaw_sigma_rad + config.yaw_sigma_per_50m * far + config.yaw_sigma_sparse_rad * sparse)
         * CLASS_YAW_AMBIGUITY_BY_ID[box_cls]
     )
-    # Sparse objects show no clear front or back: flips start more often with fewer points.
-    flipped = markov(rng, (T, N), config.yaw_flip_rate * nl * 4.0 * sparse_grid, config.yaw_flip_exit)
     yaw = wrap_angle(yaw_true + sigma_yaw * e_yaw[td, nd] + np.pi * flipped[td, nd])
 
     # --- classification ---------------------------------------------------------------------
-    # Models trained on the same data confuse the same objects: a shared chain plus their own.
-    own_rate = (1.0 - config.confusion_share) * confusion_rate(config, cls)
-    confused_grid = shared.confused | markov(rng, (T, N), own_rate[None, :], config.confusion_exit)
     confused = confused_grid[td, nd]
     alternative = shared.alternative
     label = np.where(confused, alternative[nd], box_cls)
 
     # --- scores -----------------------------------------------------------------------------
-    score_noise = rng.standard_normal((T, N))
+    score_noise = rng.standard_normal(len(td))
+    ghost_u = rng.random(len(td))
     error = np.sqrt(np.mean(box_e_centre**2, axis=-1))
     score_logit = (
         config.score_logit_base
@@ -232,32 +259,29 @@ def simulate_model(
         + 0.5 * CLASS_DETECTION_LOGIT_BY_ID[box_cls]
         - 0.5 * confused
         + model.score_bias
-        + config.score_noise * score_noise[td, nd]
+        + config.score_noise * score_noise
     )
     score = expit(score_logit)
 
     # --- ghosts -----------------------------------------------------------------------------
-    ghost_u = rng.random((T, N))
-    ghost_offset = rng.normal(0.0, config.ghost_offset_m, (T, N, 2))
-    ghost_scale = rng.uniform(*config.ghost_score_factor, (T, N))
-    ghost_same = rng.random((T, N)) < GHOST_SAME_CLASS_PROB
-    ghost_log_size = rng.normal(0.0, 0.1, (T, N, 3))
-    ghost_flip = rng.random((T, N)) < 0.2
     p_ghost = np.clip(config.ghost_rate * fp * (1.0 + far), 0.0, 1.0)
     # The boxes with a ghost, as indices into the boxes and as (sweep, track).
-    g = np.flatnonzero(ghost_u[td, nd] < p_ghost)
+    g = np.flatnonzero(ghost_u < p_ghost)
     tg, ng = td[g], nd[g]
+    ghost_normal = rng.standard_normal((len(g), 5))
+    ghost_scale_u, ghost_same_u, ghost_flip_u = rng.random((3, len(g)))
     ghost_centre = centre[g]
-    ghost_centre[:, :2] += ghost_offset[tg, ng]
+    ghost_centre[:, :2] += config.ghost_offset_m * ghost_normal[:, :2]
     ghost_boxes = np.concatenate(
         [
             ghost_centre,
-            size[g] * np.exp(ghost_log_size[tg, ng]),
-            wrap_angle(yaw[g] + np.pi * ghost_flip[tg, ng])[:, None],
+            size[g] * np.exp(0.1 * ghost_normal[:, 2:]),
+            wrap_angle(yaw[g] + np.pi * (ghost_flip_u < 0.2))[:, None],
         ],
         axis=1,
     )
-    ghost_labels = np.where(ghost_same[tg, ng], label[g], alternative[ng])
+    ghost_labels = np.where(ghost_same_u < GHOST_SAME_CLASS_PROB, label[g], alternative[ng])
+    ghost_scale = uniform(ghost_scale_u, *config.ghost_score_factor)
 
     clutter = _clutter(scene, config, model, rng, fp)
 
@@ -265,7 +289,7 @@ def simulate_model(
         np.concatenate([td, tg, clutter.sweep]),
         np.concatenate([np.concatenate([centre, size, yaw[:, None]], axis=1), ghost_boxes, clutter.boxes]),
         np.concatenate([label, ghost_labels, clutter.class_ids]).astype(np.int16),
-        np.concatenate([score, score[g] * ghost_scale[tg, ng], clutter.scores]),
+        np.concatenate([score, score[g] * ghost_scale, clutter.scores]),
         np.concatenate([nd, ng, clutter.gt_index]).astype(np.int32),
     )
 

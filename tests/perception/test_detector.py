@@ -15,6 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from v4c_env.perception.config import CLUTTER_CLASS_PROB, PRESETS, DetectorModel, PerceptionConfig
+from v4c_env.perception.detections import Detections
 from v4c_env.perception.detector import (
     CLUTTER_CLASS_CDF,
     CROWD_RADIUS_M,
@@ -231,6 +232,29 @@ def test_determinism_per_seed():
         np.testing.assert_array_equal(x.scores, y.scores)
         np.testing.assert_array_equal(x.class_ids, y.class_ids)
     assert any(len(x) != len(z) or not np.array_equal(x.boxes, z.boxes) for x, z in zip(a, c))
+
+
+@pytest.mark.parametrize("preset", ["valeo4cast", "severe"])
+def test_detector_output_passes_the_detections_checks(preset):
+    """detect_scene builds its Detections unchecked: the checked constructor accepts every one."""
+    rng = np.random.default_rng(7)
+    scene = make_scene(rng.uniform(-60, 60, (80, 2)), num_sweeps=20, moving=True, points=rng.integers(0, 30, 80))
+    dets = detect(scene, 7, preset, false_positive_rate=3.0)
+    assert sum(map(len, dets)) > 100
+    for d in dets:
+        Detections(d.timestamp_ns, d.boxes, d.class_ids, d.scores, d.gt_index)  # raises if a check fails
+        assert d.boxes.dtype == d.scores.dtype == np.float64
+        assert d.class_ids.dtype == np.int16 and d.gt_index.dtype == np.int32
+
+
+def test_unchecked_detections_skip_the_checks_that_the_constructor_makes():
+    bad = (5, np.full((1, 7), np.nan), np.zeros(1, dtype=np.int16), np.ones(1), np.zeros(1, dtype=np.int32))
+    with pytest.raises(ValueError, match="NaN"):
+        Detections(*bad)
+    unchecked = Detections.unchecked(*bad)
+    assert unchecked.timestamp_ns == 5 and len(unchecked) == 1 and unchecked.boxes is bad[1]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        unchecked.scores = np.zeros(1)
 
 
 def _recall(scene, dets) -> np.ndarray:

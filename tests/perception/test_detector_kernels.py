@@ -14,7 +14,7 @@ from test_detector import make_scene, ring
 
 from v4c_env.perception import detector_kernels as kernels
 from v4c_env.perception.config import PRESETS, PerceptionConfig
-from v4c_env.perception.detector import SceneGeometry, detect_scene, shared_errors, simulate_model
+from v4c_env.perception.detector import SceneGeometry, detect_scene, object_spans, shared_errors, simulate_model
 from v4c_env.perception.ensemble import close_pairs, ensemble_sweeps
 
 
@@ -73,7 +73,9 @@ def test_simulate_model_equals_the_numpy_model_on_hand_built_scenes(overrides):
             shared = shared_errors(scene, config, a)
             want_shared = oracle.shared_errors(scene, config, b)
             for field in dataclasses.fields(shared):
-                np.testing.assert_array_equal(getattr(shared, field.name), getattr(want_shared, field.name))
+                got_field, want_field = getattr(shared, field.name), getattr(want_shared, field.name)
+                for x, y in zip(*((got_field, want_field) if field.name == "spans" else ([got_field], [want_field]))):
+                    np.testing.assert_array_equal(x, y)
             for model in config.models:
                 got = simulate_model(scene, config, model, a, shared, geometry)
                 want = oracle.simulate_model(scene, config, model, b, want_shared, oracle.Geometry(scene, 5))
@@ -90,29 +92,45 @@ def test_scene_geometry_equals_the_numpy_geometry(synthetic_scene):
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
 
 
+def _random_valid(rng, num_steps, n):
+    """(num_steps, n) annotation masks with never-seen tracks, short tracks and gaps."""
+    return rng.random((num_steps, n)) < rng.choice([0.0, 0.1, 0.5, 0.9, 1.0], size=n)
+
+
 @settings(max_examples=40, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(0, 40), st.integers(0, 9), st.sampled_from([0.0, 0.5, 0.9, 0.99]))
-def test_ar1_equals_the_plain_recursion(seed, num_steps, width, rho):
-    eps = np.random.default_rng(seed).standard_normal((num_steps, width))
-    want = np.empty_like(eps)
-    if num_steps:
-        want[0] = eps[0]
-    for t in range(1, num_steps):
-        want[t] = np.sqrt(1.0 - rho * rho) * eps[t] + rho * want[t - 1]
-    np.testing.assert_array_equal(kernels.ar1(eps.copy(), rho), want)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 40), st.integers(0, 9), st.sampled_from([0.0, 0.5, 0.9, 0.99]))
+def test_ar1_spans_equal_the_recursion_over_the_grid(seed, num_steps, n, rho):
+    rng = np.random.default_rng(seed)
+    spans = object_spans(_random_valid(rng, num_steps, n))
+    eps = rng.standard_normal((len(spans.flat), 3))
+    rhos = np.array([rho, 0.3, 0.0])
+    want = oracle.ar1(oracle.on_grid(eps, spans, (num_steps, n)), spans, rhos)
+    np.testing.assert_array_equal(kernels.ar1_spans(eps.copy(), spans.start, rhos), want)
 
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.integers(1, 60), st.integers(0, 12), st.sampled_from([0.0, 0.05, 0.3, 1.0]))
-def test_markov_equals_the_loop_free_numpy_chains(seed, num_steps, n, p_off):
+def test_markov_spans_equal_the_loop_free_numpy_chains(seed, num_steps, n, p_off):
     rng = np.random.default_rng(seed)
+    spans = object_spans(_random_valid(rng, num_steps, n))
     # Per-sweep and per-object rates, with the extremes 0 and 1 among them and one past 1.
     p_on = rng.choice([0.0, 0.02, 0.2, 0.7, 1.0, 1.5], size=(num_steps, n))
-    for rates in (p_on, p_on[:1]):  # per sweep, or one row for every sweep as for the confusion
-        u = np.random.default_rng(seed + 1).random((num_steps, n))
-        got = kernels.markov(u, rates, p_off)
-        want = oracle.markov(np.random.default_rng(seed + 1), (num_steps, n), rates, p_off)
-        np.testing.assert_array_equal(got, want)
+    u = rng.random(len(spans.flat))
+    p_first = rng.choice([0.0, 0.3, 1.0], size=n)
+    got = kernels.markov_spans(u, p_on.reshape(-1)[spans.flat], p_off, spans.start, p_first)
+    want = oracle.markov(oracle.on_grid(u, spans, (num_steps, n)), p_on, p_off, spans, p_first)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_object_spans_run_from_first_to_last_annotation():
+    valid = np.array([[0, 1, 0, 0], [1, 0, 0, 0], [0, 1, 0, 1]], dtype=bool)
+    spans = object_spans(valid)
+    np.testing.assert_array_equal(spans.start, [0, 1, 4, 4, 5])
+    np.testing.assert_array_equal(spans.first, [1, 0, 0, 2])
+    np.testing.assert_array_equal(spans.flat, [4, 1, 5, 9, 11])
+    np.testing.assert_array_equal(spans.track, [0, 1, 1, 1, 3])
+    np.testing.assert_array_equal(spans.cell[spans.flat], np.arange(5))
+    assert (spans.cell >= 0).sum() == 5
 
 
 @settings(max_examples=40, deadline=None)

@@ -98,15 +98,17 @@ def test_thinned_real_logs_lose_what_the_detection_curve_predicts(av2_scenes):
     each LiDAR return kept with probability 0.4 (median 3 and 5 points per box, 26 % and 19 % of
     boxes without a point, sparser than the sparse real logs of issue 11) lose HOTA, but of the
     size the detection curve predicts for those point counts (the recall it gives the ground
-    truth falls by about as much), and stay near the paper's band."""
+    truth falls by about as much), and stay near the paper's band. HOTA is a mean over perception
+    seeds: one seed's drop wanders by about 0.03, as much as the band is wide."""
     pytest.importorskip("trackeval")
     scenes = [_prefix(s, 60) for s in av2_scenes]
     sparse = [sparsify_scene(s, 0.4, seed=[0, i]) for i, s in enumerate(scenes)]
     stats = point_statistics(sparse)
     assert stats["median_points"] <= 4 and stats["zero_point_fraction"] > 0.2
     config = PerceptionConfig.preset("valeo4cast")
-    dense_hota = evaluate_config(scenes, config)["HOTA"]
-    sparse_hota = evaluate_config(sparse, config)["HOTA"]
+    seeds = range(4)
+    dense_hota = np.mean([evaluate_config(scenes, config, seed=seed)["HOTA"] for seed in seeds])
+    sparse_hota = np.mean([evaluate_config(sparse, config, seed=seed)["HOTA"] for seed in seeds])
     recall_drop = _expected_recall(scenes, config) - _expected_recall(sparse, config)
     print(dense_hota, sparse_hota, recall_drop)
     assert 0.03 < recall_drop < 0.12

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -45,6 +45,18 @@ class Detections:
         if n and (self.class_ids.min() < 0 or self.class_ids.max() >= NUM_CLASSES):
             raise ValueError(f"{where}: class_ids outside 0..{NUM_CLASSES - 1}")
 
+    @classmethod
+    def unchecked(
+        cls, timestamp_ns: int, boxes: np.ndarray, class_ids: np.ndarray, scores: np.ndarray, gt_index: np.ndarray
+    ) -> Detections:
+        """Detections without `__post_init__`'s checks, for a producer whose arrays hold, by
+        construction, what the checks test (the detector's ensembling); user input goes through
+        the checked constructor."""
+        self = object.__new__(cls)
+        for name, value in zip(_FIELDS, (timestamp_ns, boxes, class_ids, scores, gt_index)):
+            object.__setattr__(self, name, value)
+        return self
+
     def __len__(self) -> int:
         return len(self.scores)
 
@@ -57,6 +69,9 @@ class Detections:
             np.zeros(0),
             np.zeros(0, dtype=np.int32),
         )
+
+
+_FIELDS = tuple(field.name for field in fields(Detections))
 
 
 def check_sweep_boxes(where: str, boxes: np.ndarray, class_ids: np.ndarray, scores: np.ndarray | None = None) -> None:

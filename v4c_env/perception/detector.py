@@ -30,14 +30,15 @@ Error mechanisms of one simulated detector, per ground-truth object and sweep:
 - Scores rank like a real detector's: a logistic of visibility, range and the box's own error.
 
 All randomness comes from the numpy Generator passed in, in a fixed order: the same seed gives the
-same detections. The arithmetic runs as compiled loops (`detector_kernels`) between numpy's
+same detections. The per-object processes are drawn only over each object's span of sweeps (first
+to last annotation), in one Generator call per kind and model, and the per-box numbers (score
+noise, ghosts) only for the boxes output. The arithmetic runs as compiled loops (`detector_kernels`) between numpy's
 transcendental ufuncs; tests/perception/detector_oracle.py keeps the plain-numpy version, which
 gives the same detections bit for bit.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -175,7 +176,8 @@ def detect_scene(scene: Scene, config: PerceptionConfig, rng: np.random.Generato
         np.concatenate([r.sweep for r in raw]),
         scene.num_sweeps,
     )
-    return [Detections(int(scene.timestamps_ns[t]), *merged[t]) for t in range(scene.num_sweeps)]
+    # The ensembling built these arrays with the shapes, dtypes and values Detections checks.
+    return [Detections.unchecked(int(scene.timestamps_ns[t]), *merged[t]) for t in range(scene.num_sweeps)]
 
 
 class RawDetections(NamedTuple):
@@ -199,16 +201,60 @@ class RawDetections(NamedTuple):
     gt_index: np.ndarray
 
 
+class Spans(NamedTuple):
+    """The S cells (sweep, track) from each track's first to its last annotated sweep, track by
+    track, in time order within a track: where the per-object error processes are drawn.
+
+    Attributes:
+        start: (N + 1,) int64, track n's cells are start[n]:start[n + 1] (none if never annotated).
+        first: (N,) int64, each track's first annotated sweep (0 if never annotated).
+        track: (S,) int64, each cell's track.
+        flat: (S,) int64, each cell's sweep-major index into (T, N).
+        cell: (T * N,) int64, the cell of each sweep-major (sweep, track), -1 outside the spans.
+    """
+
+    start: np.ndarray
+    first: np.ndarray
+    track: np.ndarray
+    flat: np.ndarray
+    cell: np.ndarray
+
+
+def object_spans(valid: np.ndarray) -> Spans:
+    """The `Spans` of a (T, N) bool annotation mask."""
+    T, N = valid.shape
+    annotated = valid.any(axis=0)
+    first = np.where(annotated, valid.argmax(axis=0), 0)
+    length = np.where(annotated, T - valid[::-1].argmax(axis=0) - first, 0)
+    start = np.concatenate([[0], np.cumsum(length)])
+    track = np.repeat(np.arange(N), length)
+    sweep = first[track] + np.arange(len(track)) - start[track]
+    flat = sweep * N + track
+    cell = np.full(T * N, -1, dtype=np.int64)
+    cell[flat] = np.arange(len(flat))
+    return Spans(start, first, track, flat, cell)
+
+
+def stationary_on(p_on: np.ndarray | float, p_off: float) -> np.ndarray:
+    """P(on) in the stationary law of two-state chains switching on with `p_on` (clipped to [0, 1])
+    and off with `p_off`, elementwise (0 where both are 0)."""
+    p_on = np.clip(np.asarray(p_on, dtype=np.float64), 0.0, 1.0)
+    denom = p_on + p_off
+    return np.divide(p_on, denom, out=np.zeros_like(p_on), where=denom > 0)
+
+
 @dataclass(frozen=True)
 class SharedErrors:
     """Error processes common to the simulated models (they see one point cloud, share training data).
 
     Attributes:
-        miss_latent: (num_sweeps, num_tracks) unit AR(1) latent, the shared part of the miss decision.
-        confused: (num_sweeps, num_tracks) bool, the shared class-confusion chain.
+        spans: the cells where the per-object processes run (`object_spans` of the scene).
+        miss_latent: (S,) unit AR(1) latent over the spans, the shared part of the miss decision.
+        confused: (S,) bool, the shared class-confusion chain over the spans.
         alternative: (num_tracks,) int64, the class each object is confused with (itself if none).
     """
 
+    spans: Spans
     miss_latent: np.ndarray
     confused: np.ndarray
     alternative: np.ndarray
@@ -221,12 +267,25 @@ def confusion_rate(config: PerceptionConfig, cls: np.ndarray) -> np.ndarray:
 
 
 def shared_errors(scene: Scene, config: PerceptionConfig, rng: np.random.Generator) -> SharedErrors:
-    """Draw the error processes the models share for `scene`."""
-    shape = (scene.num_sweeps, scene.num_tracks)
+    """Draw the error processes the models share for `scene`.
+
+    The processes run over each object's span of sweeps only (no draw where there is no object),
+    each started in its stationary law at the object's first sweep, so their statistics are
+    those of processes running over the whole log.
+    """
+    spans = object_spans(scene.valid)
     cls = scene.class_ids.astype(np.int64)
-    (latent,) = _ar1(rng, scene.num_sweeps, [((scene.num_tracks,), config.miss_correlation)])
+    latent = kernels.ar1_spans(
+        rng.standard_normal((len(spans.flat), 1)), spans.start, np.array([config.miss_correlation])
+    )[:, 0]
     rate = config.confusion_share * confusion_rate(config, cls)
-    confused = _markov(rng, shape, rate[None, :], config.confusion_exit)
+    confused = kernels.markov_spans(
+        rng.random(len(spans.flat)),
+        rate[spans.track],
+        config.confusion_exit,
+        spans.start,
+        stationary_on(rate, config.confusion_exit),
+    )
     pick = rng.random(scene.num_tracks)
     alternative = np.array(
         [
@@ -235,7 +294,7 @@ def shared_errors(scene: Scene, config: PerceptionConfig, rng: np.random.Generat
         ],
         dtype=np.int64,
     )
-    return SharedErrors(latent, confused, alternative)
+    return SharedErrors(spans, latent, confused, alternative)
 
 
 class SceneGeometry:
@@ -277,25 +336,19 @@ def accumulated_points(visibility: np.ndarray, valid: np.ndarray, num_sweeps: in
     return np.where(valid, total / window[:, None], 0.0)
 
 
-def _ar1(rng: np.random.Generator, num_steps: int, processes: list[tuple[tuple, float]]) -> list[np.ndarray]:
-    """Stationary unit-variance AR(1) processes along axis 0: one (num_steps, *shape) array per
-    (shape, rho) of `processes`, their innovations drawn from `rng` one process after the other."""
-    out = []
-    for shape, rho in processes:
-        eps = rng.standard_normal((num_steps, math.prod(shape)))
-        out.append(kernels.ar1(eps, float(rho)).reshape(num_steps, *shape))
-    return out
+def flip_start(config: PerceptionConfig, spans: Spans, flip_rate: np.ndarray) -> np.ndarray:
+    """(N,) probability that an object's yaw is flipped at its first annotated sweep, given the
+    (T, N) flip start rates: the law of a chain run over the whole log from its stationary law.
 
-
-def _markov(rng: np.random.Generator, shape: tuple, p_on: np.ndarray, p_off: float) -> np.ndarray:
-    """(T, N) bool two-state chains along axis 0, started from their stationary law.
-
-    p_on: per-sweep probability of switching on, (1, N) or (T, N) (clipped to [0, 1]); p_off: of
-    switching off.
+    Before its first annotation an object has no point, so its chain ran at the no-point rate
+    (and is in that rate's stationary law, whatever the log's length), then took one step at the
+    first sweep's rate; an object annotated from the first sweep starts in that sweep's law.
     """
-    p_on = np.asarray(p_on, dtype=np.float64)
-    rows = p_on if p_on.shape == (1, shape[1]) else np.broadcast_to(p_on, shape)
-    return kernels.markov(rng.random(shape), rows, float(p_off))
+    rate = np.clip(flip_rate[spans.first, np.arange(len(spans.first))], 0.0, 1.0)
+    exit_p = config.yaw_flip_exit
+    unseen = stationary_on(config.yaw_flip_rate * config.noise_level * 4.0, exit_p)
+    entered = unseen * (1.0 - exit_p) + (1.0 - unseen) * rate
+    return np.where(spans.first > 0, entered, stationary_on(rate, exit_p))
 
 
 def detection_probability(
@@ -391,26 +444,32 @@ def simulate_model(
     fp = config.effective_false_positives * model.false_positive_scale
     nl = config.noise_level
 
-    # Every error process is drawn for every (sweep, track), in this order, which keeps the random
-    # stream fixed; they are evaluated only where the model outputs a box.
+    spans = shared.spans
+    S = len(spans.flat)
+    # The processes over the spans, in one call per kind: per cell the model's own miss latent, then
+    # its centre (3), size (3) and yaw errors (time-correlated), then the uniforms of two chains.
     rho_miss, rho_loc = config.miss_correlation, config.localization_correlation
-    # The model's own miss latent, then its centre, size and yaw errors (time-correlated).
-    own, e_centre, e_size, e_yaw = _ar1(
-        rng, T, [((N,), rho_miss), ((N, 3), rho_loc), ((N, 3), rho_loc), ((N,), rho_loc)]
-    )
+    errors = kernels.ar1_spans(rng.standard_normal((S, 8)), spans.start, np.array([rho_miss] + [rho_loc] * 7))
+    chain_u = rng.random((2, S))
     sparse_grid = 1.0 / np.sqrt(1.0 + points)
     # Sparse objects show no clear front or back: flips start more often with fewer points.
-    flipped = _markov(rng, (T, N), config.yaw_flip_rate * nl * 4.0 * sparse_grid, config.yaw_flip_exit)
+    flip_grid = config.yaw_flip_rate * nl * 4.0 * sparse_grid
+    flipped = kernels.markov_spans(
+        chain_u[0],
+        flip_grid.reshape(-1)[spans.flat],
+        config.yaw_flip_exit,
+        spans.start,
+        flip_start(config, spans, flip_grid),
+    )
     # Models trained on the same data confuse the same objects: a shared chain plus their own.
     own_rate = (1.0 - config.confusion_share) * confusion_rate(config, cls)
-    confused_grid = shared.confused | _markov(rng, (T, N), own_rate[None, :], config.confusion_exit)
-    score_noise = rng.standard_normal((T, N))
-    ghost_u = rng.random((T, N))
-    ghost_offset = rng.normal(0.0, config.ghost_offset_m, (T, N, 2))
-    ghost_scale = rng.uniform(*config.ghost_score_factor, (T, N))
-    ghost_same = rng.random((T, N)) < GHOST_SAME_CLASS_PROB
-    ghost_log_size = rng.normal(0.0, 0.1, (T, N, 3))
-    ghost_flip = rng.random((T, N)) < 0.2
+    confused_span = shared.confused | kernels.markov_spans(
+        chain_u[1],
+        own_rate[spans.track],
+        config.confusion_exit,
+        spans.start,
+        stationary_on(own_rate, config.confusion_exit),
+    )
 
     # --- misses -----------------------------------------------------------------------------
     in_grid = (
@@ -419,7 +478,7 @@ def simulate_model(
         & (np.abs(geometry.ego_xyz[..., 1]) < model.range_m)
     )
     # Flat sweep-major indices into (T, N) (np.nonzero's order): the objects in the grid, and of
-    # them the ones found, the boxes output.
+    # them the ones found, the boxes output; and their cells in the spans.
     candidates = np.flatnonzero(in_grid)
     p_detect = detection_probability(
         config,
@@ -430,10 +489,11 @@ def simulate_model(
         geometry.neighbours.reshape(-1)[candidates],
     )
     share = config.model_miss_share
-    latent = (
-        np.sqrt(share) * shared.miss_latent.reshape(-1)[candidates] + np.sqrt(1.0 - share) * own.reshape(-1)[candidates]
-    )
-    flat = candidates[ndtr(latent) < p_detect]
+    rows = spans.cell[candidates]
+    latent = np.sqrt(share) * shared.miss_latent[rows] + np.sqrt(1.0 - share) * errors[rows, 0]
+    found = ndtr(latent) < p_detect
+    flat, rows = candidates[found], rows[found]
+    box_errors = errors[rows]
     nd = flat % N
     box_cls = cls[nd]
     true_boxes = scene.boxes.reshape(T * N, 7)[flat]
@@ -443,11 +503,8 @@ def simulate_model(
 
     # --- localisation -----------------------------------------------------------------------
     centre, size_exponent, yaw = kernels.true_boxes(
-        flat,
-        scene.boxes,
-        e_centre,
-        e_size,
-        e_yaw,
+        true_boxes,
+        box_errors,
         far,
         sparse_grid.reshape(-1)[flat],
         np.cos(yaw_true),
@@ -457,13 +514,13 @@ def simulate_model(
         config.size_sigma_log,
         np.array([config.yaw_sigma_rad, config.yaw_sigma_per_50m, config.yaw_sigma_sparse_rad]),
         CLASS_YAW_AMBIGUITY_BY_ID[box_cls],
-        flipped,
+        flipped[rows],
     )
     size = true_boxes[:, 3:6] * np.exp(size_exponent)
     yaw = wrap_angle(yaw)
 
     # --- classification ---------------------------------------------------------------------
-    confused = confused_grid.reshape(-1)[flat]
+    confused = confused_span[rows]
     label = np.where(confused, shared.alternative[nd], box_cls)
 
     # --- scores -----------------------------------------------------------------------------
@@ -477,34 +534,38 @@ def simulate_model(
     )
     log_points = np.log1p(points.reshape(-1)[flat])
     class_logit = CLASS_DETECTION_LOGIT_BY_ID[box_cls]
-    score = expit(
-        kernels.score_logits(flat, e_centre, log_points, far, class_logit, confused, score_noise, coefficients)
-    )
+    # Per box output: its score noise and whether it has a ghost.
+    score_noise = rng.standard_normal(len(flat))
+    ghost_u = rng.random(len(flat))
+    score = expit(kernels.score_logits(box_errors, log_points, far, class_logit, confused, score_noise, coefficients))
 
     # --- ghosts -----------------------------------------------------------------------------
     p_ghost = np.clip(config.ghost_rate * fp * (1.0 + far), 0.0, 1.0)
-    # The boxes with a ghost, as indices into the boxes and into (T, N).
-    g = np.flatnonzero(ghost_u.reshape(-1)[flat] < p_ghost)
-    fg = flat[g]
+    # The boxes with a ghost, and per ghost its normals (offset (2), log size (3)) and uniforms
+    # (score factor, same class, flip).
+    g = np.flatnonzero(ghost_u < p_ghost)
+    ghost_normal = rng.standard_normal((len(g), 5))
+    ghost_draws = rng.random((3, len(g)))
+    low, high = config.ghost_score_factor
     ghost_centre = centre[g]
-    ghost_centre[:, :2] += ghost_offset.reshape(-1, 2)[fg]
+    ghost_centre[:, :2] += config.ghost_offset_m * ghost_normal[:, :2]
     ghost_boxes = np.concatenate(
         [
             ghost_centre,
-            size[g] * np.exp(ghost_log_size.reshape(-1, 3)[fg]),
-            wrap_angle(yaw[g] + np.pi * ghost_flip.reshape(-1)[fg])[:, None],
+            size[g] * np.exp(0.1 * ghost_normal[:, 2:]),
+            wrap_angle(yaw[g] + np.pi * (ghost_draws[2] < 0.2))[:, None],
         ],
         axis=1,
     )
-    ghost_labels = np.where(ghost_same.reshape(-1)[fg], label[g], shared.alternative[nd[g]])
+    ghost_labels = np.where(ghost_draws[1] < GHOST_SAME_CLASS_PROB, label[g], shared.alternative[nd[g]])
 
     clutter = _clutter(scene, config, model, rng, fp)
 
     return RawDetections(
-        np.concatenate([flat // N, fg // N, clutter.sweep]),
+        np.concatenate([flat // N, flat[g] // N, clutter.sweep]),
         np.concatenate([np.concatenate([centre, size, yaw[:, None]], axis=1), ghost_boxes, clutter.boxes]),
         np.concatenate([label, ghost_labels, clutter.class_ids]).astype(np.int16),
-        np.concatenate([score, score[g] * ghost_scale.reshape(-1)[fg], clutter.scores]),
+        np.concatenate([score, score[g] * (low + (high - low) * ghost_draws[0]), clutter.scores]),
         np.concatenate([nd, nd[g], clutter.gt_index]).astype(np.int32),
     )
 

@@ -45,35 +45,35 @@ def argsort_stable(keys):
 
 
 @numba.njit(cache=True)
-def ar1(eps, rho):
-    """(T, M) stationary unit-variance AR(1) processes along axis 0, written over their
-    innovations `eps` (T, M), which it returns."""
+def ar1_spans(eps, start, rho):
+    """Stationary unit-variance AR(1) processes along each span start[n]:start[n + 1] of the rows
+    of `eps` (S, M), one per column with coefficient rho[m] (M,): written over their innovations,
+    which it returns. A span's first row is its innovation, the stationary law."""
     scale = np.sqrt(1.0 - rho * rho)
-    for t in range(1, eps.shape[0]):
-        for m in range(eps.shape[1]):
-            eps[t, m] = scale * eps[t, m] + rho * eps[t - 1, m]
+    for n in range(start.size - 1):
+        for s in range(start[n] + 1, start[n + 1]):
+            for m in range(eps.shape[1]):
+                eps[s, m] = scale[m] * eps[s, m] + rho[m] * eps[s - 1, m]
     return eps
 
 
 @numba.njit(cache=True)
-def markov(u, p_on, p_off):
-    """(T, N) bool two-state chains stepped in time from uniforms `u` (T, N), started from their
-    stationary law; p_on (1 or T, N) per-sweep switch-on probabilities, p_off the switch-off one."""
-    T, N = u.shape
-    out = np.empty((T, N), dtype=np.bool_)
-    per_sweep = p_on.shape[0] > 1
-    for n in range(N):
-        first = min(max(p_on[0, n], 0.0), 1.0)
-        denom = first + p_off
-        stationary = first / denom if denom > 0 else 0.0
-        state = u[0, n] < stationary
-        out[0, n] = state
-        for t in range(1, T):
+def markov_spans(u, p_on, p_off, start, p_first):
+    """(S,) bool two-state chains along each span start[n]:start[n + 1], stepped from uniforms
+    `u` (S,): chain n is on at its span's first row with probability p_first[n] (N,), then
+    switches on with p_on (S,) per row (clipped to [0, 1]) and off with p_off."""
+    out = np.empty(u.size, dtype=np.bool_)
+    for n in range(start.size - 1):
+        if start[n + 1] == start[n]:
+            continue
+        state = u[start[n]] < p_first[n]
+        out[start[n]] = state
+        for s in range(start[n] + 1, start[n + 1]):
             if state:
-                state = u[t, n] >= p_off
+                state = u[s] >= p_off
             else:
-                state = u[t, n] < min(max(p_on[t if per_sweep else 0, n], 0.0), 1.0)
-            out[t, n] = state
+                state = u[s] < min(max(p_on[s], 0.0), 1.0)
+            out[s] = state
     return out
 
 
@@ -342,11 +342,8 @@ def order_by_score(ref_rows, sweep, scores, num_sweeps):
 
 @numba.njit(cache=True)
 def true_boxes(
-    flat,
     boxes,
-    e_centre,
-    e_size,
-    e_yaw,
+    errors,
     far,
     sparse,
     cos_yaw,
@@ -358,45 +355,44 @@ def true_boxes(
     yaw_ambiguity,
     flipped,
 ):
-    """The localisation of the detected objects at `flat` (K,) (sweep-major indices into (T, N)):
-    centre (K, 3), the exponents of the size factors (K, 3), and the yaw before its wrap (K,).
+    """The localisation of K detected objects, from their true boxes (K, 7) and unit errors
+    (K, 8: miss latent, centre (3), size (3), yaw): centre (K, 3), the exponents of the size
+    factors (K, 3), and the yaw before its wrap (K,).
 
-    centre_sigma, yaw_sigma: (base, per 50 m, sparse) of `PerceptionConfig`; yaw_ambiguity (K,).
+    centre_sigma, yaw_sigma: (base, per 50 m, sparse) of `PerceptionConfig`; far, sparse,
+    cos_yaw, sin_yaw, yaw_ambiguity (K,); flipped (K,) bool.
     """
-    K = flat.size
-    N = boxes.shape[1]
+    K = boxes.shape[0]
     centre = np.empty((K, 3))
     size_arg = np.empty((K, 3))
     yaw = np.empty(K)
     size_scale = loc * size_sigma_log
     for k in range(K):
-        t, n = flat[k] // N, flat[k] % N
         sigma_c = loc * (centre_sigma[0] + centre_sigma[1] * far[k] + centre_sigma[2] * sparse[k])
         # Boxes are less certain along their length than across it.
-        along = 1.25 * sigma_c * e_centre[t, n, 0]
-        across = 0.7 * sigma_c * e_centre[t, n, 1]
+        along = 1.25 * sigma_c * errors[k, 1]
+        across = 0.7 * sigma_c * errors[k, 2]
         c, s = cos_yaw[k], sin_yaw[k]
-        centre[k, 0] = boxes[t, n, 0] + (c * along - s * across)
-        centre[k, 1] = boxes[t, n, 1] + (s * along + c * across)
-        centre[k, 2] = boxes[t, n, 2] + 0.5 * sigma_c * e_centre[t, n, 2]
+        centre[k, 0] = boxes[k, 0] + (c * along - s * across)
+        centre[k, 1] = boxes[k, 1] + (s * along + c * across)
+        centre[k, 2] = boxes[k, 2] + 0.5 * sigma_c * errors[k, 3]
         sigma_size = size_scale * (1.0 + far[k] + sparse[k])
         for d in range(3):
-            size_arg[k, d] = sigma_size * e_size[t, n, d]
+            size_arg[k, d] = sigma_size * errors[k, 4 + d]
         sigma_yaw = loc * (yaw_sigma[0] + yaw_sigma[1] * far[k] + yaw_sigma[2] * sparse[k]) * yaw_ambiguity[k]
-        yaw[k] = boxes[t, n, 6] + sigma_yaw * e_yaw[t, n] + math.pi * flipped[t, n]
+        yaw[k] = boxes[k, 6] + sigma_yaw * errors[k, 7] + math.pi * flipped[k]
     return centre, size_arg, yaw
 
 
 @numba.njit(cache=True)
-def score_logits(flat, e_centre, log_points, far, class_logit, confused, score_noise, coefficients):
-    """(K,) score logits of the boxes at `flat`: coefficients are (base, visibility gain, range
-    gain, error gain, model bias, noise); class_logit (K,); confused (K,) bool."""
-    N = e_centre.shape[1]
+def score_logits(errors, log_points, far, class_logit, confused, score_noise, coefficients):
+    """(K,) score logits of K boxes from their unit errors (K, 8, as `true_boxes`): coefficients
+    are (base, visibility gain, range gain, error gain, model bias, noise); log_points, far,
+    class_logit, score_noise (K,); confused (K,) bool."""
     base, visibility, range_gain, error_gain, bias, noise = coefficients
-    out = np.empty(flat.size)
-    for k in range(flat.size):
-        t, n = flat[k] // N, flat[k] % N
-        e0, e1, e2 = e_centre[t, n, 0], e_centre[t, n, 1], e_centre[t, n, 2]
+    out = np.empty(errors.shape[0])
+    for k in range(out.size):
+        e0, e1, e2 = errors[k, 1], errors[k, 2], errors[k, 3]
         error = np.sqrt((e0 * e0 + e1 * e1 + e2 * e2) / 3.0)
         out[k] = (
             base
@@ -406,7 +402,7 @@ def score_logits(flat, e_centre, log_points, far, class_logit, confused, score_n
             + 0.5 * class_logit[k]
             - 0.5 * confused[k]
             + bias
-            + noise * score_noise[t, n]
+            + noise * score_noise[k]
         )
     return out
 
