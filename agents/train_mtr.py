@@ -6,7 +6,7 @@
 3. Evaluate on synthetic:val against ConstantVelocityForecaster with `v4c_env.evaluation`, on the same
    episodes (pooled into one protocol figure), with and without the static-mode post-processing.
 
-    python agents/train_mtr.py --out-dir runs/mtr                      # the default: CPU size, ~30-50 min on 2 cores
+    python agents/train_mtr.py --out-dir runs/mtr                      # the default: CPU size, ~30 min alone on 2 cores
     python agents/train_mtr.py --out-dir runs/mtr --resume             # continues from runs/mtr/last.pt
     torchrun --nproc-per-node 2 agents/train_mtr.py --out-dir runs/ddp  # data-parallel (gloo on CPU, NCCL on GPUs)
 
@@ -66,7 +66,7 @@ class Args:
 
     seed: int = field(default=0, metadata=_help("seed of the data, the weights and the batch order"))
     scenes: int = field(
-        default=64,
+        default=256,
         metadata=_help("synthetic:train scenes the training episodes draw from (synthetic:val for evaluation)"),
     )
     num_sweeps: int = field(
@@ -75,13 +75,13 @@ class Args:
             f"sweeps per synthetic scene (156 = the 15.5 s of an AV2 log; fewer for quick runs, at least {MIN_SWEEPS})"
         ),
     )
-    pretrain_episodes: int = field(default=32, metadata=_help("episodes of oracle perception for pretraining"))
-    finetune_episodes: int = field(default=32, metadata=_help("episodes of imperfect perception for finetuning"))
+    pretrain_episodes: int = field(default=96, metadata=_help("episodes of oracle perception for pretraining"))
+    finetune_episodes: int = field(default=48, metadata=_help("episodes of imperfect perception for finetuning"))
     eval_episodes: int = field(default=4, metadata=_help("synthetic:val episodes of the final evaluation (0: none)"))
     pretrain_epochs: int = field(
-        default=3, metadata=_help("total pretraining epochs (passes over the cached frames; 0: none)")
+        default=4, metadata=_help("total pretraining epochs (passes over the cached frames; 0: none)")
     )
-    finetune_epochs: int = field(default=2, metadata=_help("total finetuning epochs (0: none)"))
+    finetune_epochs: int = field(default=6, metadata=_help("total finetuning epochs (0: none)"))
     batch_size: int = field(default=4, metadata=_help("frames per optimiser step"))
     max_agents: int = field(
         default=48,

@@ -3,7 +3,7 @@
 `v4c_env.forecasters.load_forecaster("mtr")` calls `finetuned()`, `load_forecaster("mtr-pretrained")`
 calls `pretrained()` (entry points `v4c.forecasters` in pyproject.toml). How each file was trained, and
 its training log, are in `agents/mtr/checkpoints/README.md`; `ablation(name)` loads the ablation
-checkpoints listed there (the four matching strategies, and no pretraining).
+checkpoints listed there (their pretrained weights, the four matching strategies, and no pretraining).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from agents.mtr.policy import MTRPolicy
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 FINETUNED = CHECKPOINTS / "mtr_valeo4cast.pt"
 PRETRAINED = CHECKPOINTS / "mtr_pretrained.pt"
-ABLATIONS = ("one_to_one_t0", "one_to_one_past", "many_to_one_t0", "many_to_one_past", "no_pretraining")
+ABLATIONS = ("pretrained", "one_to_one_t0", "one_to_one_past", "many_to_one_t0", "many_to_one_past", "no_pretraining")
 
 
 def _load(path: Path) -> MTRPolicy:
@@ -36,8 +36,9 @@ def pretrained() -> MTRPolicy:
 
 
 def ablation(name: str) -> MTRPolicy:
-    """An ablation checkpoint: finetuned with one of the four matching strategies from the same
-    pretrained weights, or `no_pretraining` (finetuned only). A ValueError for an unknown name."""
+    """An ablation checkpoint: the pretrained weights (`pretrained`), finetuned from them with one of
+    the four matching strategies, or `no_pretraining` (finetuned only); one training run of its own,
+    not the shipped `mtr`'s. A ValueError for an unknown name."""
     if name not in ABLATIONS:
         raise ValueError(f"unknown MTR ablation {name!r}; valid names: {', '.join(ABLATIONS)}")
     return _load(CHECKPOINTS / f"ablation_{name}.pt")

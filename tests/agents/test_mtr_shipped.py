@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
 
+from agents import train_mtr
 from agents.mtr import shipped
 from agents.mtr.policy import MTRPolicy
 from v4c_env.forecasters import check_action, load_forecaster
@@ -29,8 +32,19 @@ def test_shipped_files_are_small():
         assert path.stat().st_size <= 10 * 2**20
 
 
+def test_the_shipped_model_is_the_training_scripts_default_recipe():
+    """`mtr` came from `python agents/train_mtr.py` with its defaults (the README says so): the
+    arguments stored in the checkpoint are the script's current defaults, bar where files went."""
+    saved = dict(shipped.finetuned().metadata["args"])
+    defaults = dataclasses.asdict(train_mtr.Args())
+    for where in ("out_dir", "cache_dir", "progress", "threads", "device"):
+        saved.pop(where), defaults.pop(where)
+    assert saved == defaults
+    assert shipped.pretrained().metadata["args"] == shipped.finetuned().metadata["args"]
+
+
 def test_unknown_ablation_name():
-    with pytest.raises(ValueError, match="valid names: one_to_one_t0"):
+    with pytest.raises(ValueError, match="valid names: pretrained, one_to_one_t0"):
         shipped.ablation("nearest")
 
 
@@ -38,3 +52,12 @@ def test_a_name_with_a_checkpoint_loads_that_file():
     policy = load_forecaster("mtr", checkpoint=shipped.PRETRAINED)  # the name, other weights
     assert isinstance(policy, MTRPolicy)
     assert {phase for phase, epochs in policy.progress.items() if epochs} == {"pretrain"}
+
+
+@pytest.mark.parametrize("name", shipped.ABLATIONS)
+def test_every_ablation_checkpoint_loads(name):
+    policy = shipped.ablation(name)
+    phases = {phase for phase, epochs in policy.progress.items() if epochs}
+    assert phases == (
+        {"pretrain"} if name == "pretrained" else {"finetune"} if name == "no_pretraining" else {"pretrain", "finetune"}
+    )

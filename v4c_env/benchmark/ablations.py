@@ -74,7 +74,8 @@ STRATEGY_ROWS = {
 }
 NO_POSTPROCESS = "many-to-one past without post-processing"
 NO_PRETRAINING = "many-to-one past without pretraining"
-SHIPPED = "shipped mtr (many-to-one, past; its own training run)"
+SHIPPED_PRETRAINED = "shipped mtr-pretrained (its own training run)"
+SHIPPED = "shipped mtr (many-to-one, past; the same run, finetuned)"
 SHIPPED_NO_POSTPROCESS = "shipped mtr without post-processing"
 PAPER = {  # DESIGN.md §4: validation mAP_f / non-linear mAP_f (%)
     "one_to_one_t0": (62.1, 64.7),
@@ -85,18 +86,19 @@ PAPER = {  # DESIGN.md §4: validation mAP_f / non-linear mAP_f (%)
 
 
 def default_rows() -> tuple[Row, ...]:
-    """The paper's rows on the ablation checkpoints (`agents/mtr/checkpoints/ablation_<name>.pt`: the four
-    strategies finetuned from the same pretrained weights, and one finetuned without pretraining), and
-    the shipped `mtr` (trained separately, with many-to-one / past matching) next to them."""
+    """The paper's rows on the ablation checkpoints (`agents/mtr/checkpoints/ablation_<name>.pt`: one
+    run's pretrained weights, the four strategies finetuned from them, and one finetuned without
+    pretraining), and the shipped `mtr-pretrained` / `mtr` (a training run of their own) next to them."""
 
     def ckpt(name: str) -> str:
         return str(CHECKPOINTS / f"ablation_{name}.pt")
 
-    rows = [Row(NO_FINETUNING, "mtr-pretrained", None, True, 43.3, 33.6)]
+    rows = [Row(NO_FINETUNING, MTR_CLASS, ckpt("pretrained"), True, 43.3, 33.6)]
     rows += [Row(label, MTR_CLASS, ckpt(name), True, *PAPER[name]) for name, label in STRATEGY_ROWS.items()]
     rows += [
         Row(NO_POSTPROCESS, MTR_CLASS, ckpt("many_to_one_past"), False, 54.6, None),
         Row(NO_PRETRAINING, MTR_CLASS, ckpt("no_pretraining"), True, 62.9, None),
+        Row(SHIPPED_PRETRAINED, "mtr-pretrained", None, True, 43.3, 33.6),
         Row(SHIPPED, "mtr", None, True, 63.0, 67.5),
         Row(SHIPPED_NO_POSTPROCESS, "mtr", None, False, 54.6, None),
     ]
@@ -113,7 +115,7 @@ def default_comparisons() -> tuple[Comparison, ...]:
     out += [
         Comparison("post-processing helps (ablation model)", best, NO_POSTPROCESS),
         Comparison("pretraining helps", best, NO_PRETRAINING),
-        Comparison("finetuning (shipped mtr) beats none", SHIPPED, NO_FINETUNING),
+        Comparison("finetuning (shipped mtr) beats its pretraining", SHIPPED, SHIPPED_PRETRAINED),
         Comparison("post-processing helps (shipped mtr)", SHIPPED, SHIPPED_NO_POSTPROCESS),
     ]
     return tuple(out)
