@@ -36,9 +36,9 @@ def pretrained() -> MTRPolicy:
 
 
 def ablation(name: str) -> MTRPolicy:
-    """An ablation checkpoint: the pretrained weights (`pretrained`), finetuned from them with one of
-    the four matching strategies, or `no_pretraining` (finetuned only); one training run of its own,
-    not the shipped `mtr`'s. A ValueError for an unknown name."""
+    """An ablation checkpoint: one run's pretrained weights (`pretrained`), finetuned from them with
+    one of the four matching strategies, or `no_pretraining` (finetuned only). Today that run is the
+    shipped pair's. A ValueError for an unknown name."""
     if name not in ABLATIONS:
         raise ValueError(f"unknown MTR ablation {name!r}; valid names: {', '.join(ABLATIONS)}")
     return _load(CHECKPOINTS / f"ablation_{name}.pt")

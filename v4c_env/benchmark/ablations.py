@@ -74,8 +74,8 @@ STRATEGY_ROWS = {
 }
 NO_POSTPROCESS = "many-to-one past without post-processing"
 NO_PRETRAINING = "many-to-one past without pretraining"
-SHIPPED_PRETRAINED = "shipped mtr-pretrained (its own training run)"
-SHIPPED = "shipped mtr (many-to-one, past; the same run, finetuned)"
+SHIPPED_PRETRAINED = "shipped mtr-pretrained"
+SHIPPED = "shipped mtr (many-to-one, past)"
 SHIPPED_NO_POSTPROCESS = "shipped mtr without post-processing"
 PAPER = {  # DESIGN.md §4: validation mAP_f / non-linear mAP_f (%)
     "one_to_one_t0": (62.1, 64.7),
@@ -88,7 +88,8 @@ PAPER = {  # DESIGN.md §4: validation mAP_f / non-linear mAP_f (%)
 def default_rows() -> tuple[Row, ...]:
     """The paper's rows on the ablation checkpoints (`agents/mtr/checkpoints/ablation_<name>.pt`: one
     run's pretrained weights, the four strategies finetuned from them, and one finetuned without
-    pretraining), and the shipped `mtr-pretrained` / `mtr` (a training run of their own) next to them."""
+    pretraining), and the shipped `mtr-pretrained` / `mtr` next to them: today the same run, kept as
+    rows of their own so that the set stays one run when the shipped pair is retrained."""
 
     def ckpt(name: str) -> str:
         return str(CHECKPOINTS / f"ablation_{name}.pt")
