@@ -49,6 +49,17 @@ from v4c_env.taxonomy import MEAN_SPEED_BY_ID, NUM_CLASSES
 
 _RECALL_POINTS = np.linspace(0, 1, NUM_RECALL_SAMPLES)
 _THRESHOLDS = np.array(DISTANCE_THRESHOLDS_M)
+# The protocol's constants, as `score_cells` and `frame_cells` take them (their last arguments).
+_CELL_CONSTANTS = (
+    _THRESHOLDS,
+    TP_THRESHOLD_INDEX,
+    FORECAST_SCALAR,
+    MEAN_SPEED_BY_ID,
+    _RECALL_POINTS,
+    MAX_DISPLACEMENT_M,
+    NUM_PROFILES,
+    NUM_CLASSES,
+)
 _CELL = 4.5  # spatial-hash cell (m), > the largest threshold so that rounding never loses a pair
 
 
@@ -154,14 +165,7 @@ def evaluate_scored(
         g.profile,
         top_k,
         compat == "av2",
-        _THRESHOLDS,
-        TP_THRESHOLD_INDEX,
-        FORECAST_SCALAR,
-        MEAN_SPEED_BY_ID,
-        _RECALL_POINTS,
-        MAX_DISPLACEMENT_M,
-        NUM_PROFILES,
-        NUM_CLASSES,
+        *_CELL_CONSTANTS,
     )
     return _result(ap, ade, fde, num_gt, compat)
 
@@ -460,14 +464,7 @@ def _evaluate(pred: PredictionArrays, gt: GroundTruthAgents, g: _Agents, top_k, 
         g.profile,
         g.cls,
         g.num_future,
-        _THRESHOLDS,
-        TP_THRESHOLD_INDEX,
-        FORECAST_SCALAR,
-        MEAN_SPEED_BY_ID,
-        _RECALL_POINTS,
-        MAX_DISPLACEMENT_M,
-        NUM_PROFILES,
-        NUM_CLASSES,
+        *_CELL_CONSTANTS,
     )
     return _result(ap, ade, fde, num_gt, compat)
 
