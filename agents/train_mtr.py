@@ -6,7 +6,7 @@
 3. Evaluate on synthetic:val against ConstantVelocityForecaster with `v4c_env.evaluation`, on the same
    episodes (pooled into one protocol figure), with and without the static-mode post-processing.
 
-    python agents/train_mtr.py --out-dir runs/mtr                      # the default: CPU size, ~30 min alone on 2 cores
+    python agents/train_mtr.py --out-dir runs/mtr                      # the default: CPU size, 5,208 steps, ~1 s each
     python agents/train_mtr.py --out-dir runs/mtr --resume             # continues from runs/mtr/last.pt
     torchrun --nproc-per-node 2 agents/train_mtr.py --out-dir runs/ddp  # data-parallel (gloo on CPU, NCCL on GPUs)
 
@@ -76,12 +76,12 @@ class Args:
         ),
     )
     pretrain_episodes: int = field(default=96, metadata=_help("episodes of oracle perception for pretraining"))
-    finetune_episodes: int = field(default=48, metadata=_help("episodes of imperfect perception for finetuning"))
+    finetune_episodes: int = field(default=96, metadata=_help("episodes of imperfect perception for finetuning"))
     eval_episodes: int = field(default=4, metadata=_help("synthetic:val episodes of the final evaluation (0: none)"))
     pretrain_epochs: int = field(
         default=4, metadata=_help("total pretraining epochs (passes over the cached frames; 0: none)")
     )
-    finetune_epochs: int = field(default=6, metadata=_help("total finetuning epochs (0: none)"))
+    finetune_epochs: int = field(default=3, metadata=_help("total finetuning epochs (0: none)"))
     batch_size: int = field(default=4, metadata=_help("frames per optimiser step"))
     max_agents: int = field(
         default=48,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -32,15 +33,26 @@ def test_shipped_files_are_small():
         assert path.stat().st_size <= 10 * 2**20
 
 
+WHERE = ("out_dir", "cache_dir", "progress", "threads", "device")  # where files went, how fast it ran
+FINETUNING_ONLY = ("finetune_episodes", "finetune_epochs", "perception", "eval_episodes")  # pretraining reads none
+
+
+def _without(args: dict, names: tuple) -> dict:
+    return {k: v for k, v in args.items() if k not in names}
+
+
 def test_the_shipped_model_is_the_training_scripts_default_recipe():
-    """`mtr` came from `python agents/train_mtr.py` with its defaults (the README says so): the
-    arguments stored in the checkpoint are the script's current defaults, bar where files went."""
-    saved = dict(shipped.finetuned().metadata["args"])
+    """`mtr` is `python agents/train_mtr.py` with its defaults, run in two steps (the checkpoints' README
+    says so): `mtr-pretrained` is the pretraining of a run whose pretraining arguments are the defaults',
+    and `mtr` finetuned it (`--init-from`, `--pretrain-epochs 0`) with the defaults' other arguments.
+    Two steps give the weights of one (test_train_mtr)."""
     defaults = dataclasses.asdict(train_mtr.Args())
-    for where in ("out_dir", "cache_dir", "progress", "threads", "device"):
-        saved.pop(where), defaults.pop(where)
-    assert saved == defaults
-    assert shipped.pretrained().metadata["args"] == shipped.finetuned().metadata["args"]
+    fine = shipped.finetuned().metadata["args"]
+    assert Path(fine["init_from"]).name == shipped.PRETRAINED.name and fine["pretrain_epochs"] == 0
+    two_step = WHERE + ("init_from", "pretrain_epochs")
+    assert _without(fine, two_step) == _without(defaults, two_step)
+    pre = shipped.pretrained().metadata["args"]
+    assert _without(pre, WHERE + FINETUNING_ONLY) == _without(defaults, WHERE + FINETUNING_ONLY)
 
 
 def test_unknown_ablation_name():

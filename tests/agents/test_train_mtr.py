@@ -13,7 +13,7 @@ import pytest
 from mtr_tiny import TINY
 
 from agents import train_mtr
-from agents.mtr.policy import MTRPolicy
+from agents.mtr.policy import MTRPolicy, state_checksum
 
 TINY_RUN = [
     "--scenes",
@@ -270,3 +270,21 @@ def test_help_describes_every_flag(capsys):
     for f in dataclasses.fields(train_mtr.Args):
         assert " ".join(f.metadata["help"].split()) in text, f.name
     assert "(default: many_to_one_past)" in text and "(default: 156)" in text
+
+
+def test_finetuning_from_a_runs_pretrained_checkpoint_gives_the_full_runs_weights(tmp_path):
+    # The ablation set and any two-step run rely on it: --init-from pretrained.pt, then finetuning,
+    # ends with the weights of the run that pretrained and finetuned in one go.
+    cache = ["--cache-dir", str(tmp_path / "cache")]
+    full = tmp_path / "full"
+    train_mtr.main(TINY_RUN + cache + ["--pretrain-epochs", "1", "--finetune-epochs", "2", "--out-dir", str(full)])
+    two_step = tmp_path / "two_step"
+    train_mtr.main(
+        TINY_RUN
+        + cache
+        + ["--init-from", str(full / "pretrained.pt"), "--pretrain-epochs", "0", "--finetune-epochs", "2"]
+        + ["--out-dir", str(two_step)]
+    )
+    a, b = MTRPolicy.load(full / "final.pt"), MTRPolicy.load(two_step / "final.pt")
+    assert a.progress == b.progress == {"pretrain": 1, "finetune": 2}
+    assert state_checksum({"model": a.model.state_dict()}) == state_checksum({"model": b.model.state_dict()})
