@@ -55,10 +55,10 @@ def _same(a, b):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
-def test_the_fma_norm_is_numpys_on_this_machine():
-    assert core._FMA_NORMS  # else the kernel never runs and the tests below compare numpy to itself
+def test_a_kernel_norm_is_numpys_on_this_machine():
+    assert core._FUSED_NORMS is not None  # else the kernel never runs and the tests below compare numpy to itself
     v = np.random.default_rng(1).normal(0, 30, (1000, 2))
-    np.testing.assert_array_equal(kernels.norms2(v), norm2(v))
+    np.testing.assert_array_equal(kernels.norms2(v, core._FUSED_NORMS), norm2(v))
 
 
 @pytest.mark.parametrize("compat, top_k, num_k", [("av2", 5, 6), ("av2", 1, 6), ("av2", 5, 5), ("fixed", 3, 6)])

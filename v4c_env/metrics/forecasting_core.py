@@ -15,9 +15,10 @@ spatial hash for many frames at once) and the pair errors are vectorised; the gr
 is sequential in score order, and the AP, ADE and FDE of every cell are plain compiled loops
 (`forecasting_kernels`). `evaluate_scored` (the environment's reward and episode metrics) takes the
 ground truth scored once (`score_truth`) and, for float64 forecasts in frame order, runs everything
-as one compiled kernel (`forecasting_kernels.frame_cells`); its distances are sqrt(fma(y, y, x*x)),
-what `np.vecdot` computes on an FMA CPU, and a probe at import checks that on this machine (else the
-numpy path runs; it stays the kernel's test oracle).
+as one compiled kernel (`forecasting_kernels.frame_cells`); its distances are what `np.vecdot`
+computes, sqrt(fma(y, y, x*x)) on numpy builds whose BLAS dot fuses and sqrt(x*x + y*y) on those
+that do not: a probe at import picks the form that equals numpy's on this machine (if neither does,
+the numpy path runs; it stays the kernel's test oracle).
 """
 
 from __future__ import annotations
@@ -166,6 +167,7 @@ def evaluate_scored(
         top_k,
         compat == "av2",
         *_CELL_CONSTANTS,
+        _FUSED_NORMS,
     )
     return _result(ap, ade, fde, num_gt, compat)
 
@@ -177,7 +179,7 @@ def _frame_kernel_applies(pred: PredictionArrays, truth: ScoredTruth, top_k, com
     gt = truth.ground_truth
     arrays = (pred.xy, pred.trajectories, pred.mode_scores, pred.detection_scores, gt.xy, gt.future_xy, gt.frame_ego_xy)
     return (
-        _FMA_NORMS
+        _FUSED_NORMS is not None
         and gt.class_id.dtype == np.int64
         and gt.num_future.dtype == np.int64
         and pred.num_modes is None
@@ -202,18 +204,19 @@ def _in_frame_order(frame: np.ndarray, num_frames: int) -> bool:
     return frame[0] >= 0 and frame[-1] < num_frames and not (np.diff(frame) < 0).any()
 
 
-def _fma_norms_match() -> bool:
-    """Whether `forecasting_kernels.norm2_scalar` gives numpy's `norm2` bit for bit on this CPU
-    and numpy build (values of every scale, signs, zeros, subnormals, near-ties)."""
+def _kernel_norm_form() -> bool | None:
+    """The `fused` argument of `forecasting_kernels.norm2_scalar` that gives numpy's `norm2` bit for
+    bit on this CPU and numpy build (values of every scale, signs, zeros, subnormals, near-ties), or
+    None when neither form does (the frame kernel then never runs)."""
     rng = np.random.default_rng(0)
-    with np.errstate(over="ignore"):
-        return _norms_agree(rng)
-
-
-def _norms_agree(rng) -> bool:
     v = rng.standard_normal((4096, 2)) * 10.0 ** rng.integers(-8, 8, (4096, 1))
     v[:8] = [[0, 0], [-0.0, 0], [3, 4], [1e-310, 1e-310], [1e300, 1e-300], [0.1, 0.2], [-2.5, 0], [0, -1e-9]]
-    return bool(np.array_equal(norms2(v), norm2(v)))
+    with np.errstate(over="ignore"):
+        reference = norm2(v)
+        for fused in (True, False):
+            if np.array_equal(norms2(v, fused), reference):
+                return fused
+    return None
 
 
 def _gt_profiles(xy, future, n, class_id) -> np.ndarray:
@@ -481,4 +484,4 @@ def _result(ap, ade, fde, num_gt, compat) -> ForecastingResult:
     return ForecastingResult(map_f=map_f, ade=ade, fde=fde, ap=ap, num_gt=num_gt, compat=compat)
 
 
-_FMA_NORMS = _fma_norms_match()  # else every metric runs as numpy's (the oracle)
+_FUSED_NORMS = _kernel_norm_form()  # None: every metric runs as numpy's (the oracle)

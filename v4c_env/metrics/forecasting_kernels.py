@@ -253,23 +253,26 @@ def score_cells(
 
 
 @numba.njit(cache=True)
-def norm2_scalar(x, y):
-    """The norm of one 2-vector as `np.vecdot` computes it on an FMA CPU (BLAS dot: x*x, then one
-    fused multiply-add); `forecasting_core` checks the identity at import before trusting it."""
-    return math.sqrt(fma(y, y, x * x))
+def norm2_scalar(x, y, fused):
+    """The norm of one 2-vector as `np.vecdot` computes it: with `fused`, x*x then one fused
+    multiply-add (BLAS dot on an FMA CPU), else x*x + y*y rounded twice (numpy builds whose vecdot
+    does not fuse). `forecasting_core` picks the form that equals numpy's at import, or none."""
+    if fused:
+        return math.sqrt(fma(y, y, x * x))
+    return math.sqrt(x * x + y * y)
 
 
 @numba.njit(cache=True)
-def norms2(v):
+def norms2(v, fused):
     """(N,) `norm2_scalar` of each row of (N, 2) float64 v (the import-time check)."""
     out = np.empty(v.shape[0])
     for i in range(v.shape[0]):
-        out[i] = norm2_scalar(v[i, 0], v[i, 1])
+        out[i] = norm2_scalar(v[i, 0], v[i, 1], fused)
     return out
 
 
 @numba.njit(cache=True)
-def _pred_profile(traj, p, mode, px, py, threshold):
+def _pred_profile(traj, p, mode, px, py, threshold, fused):
     """The official trajectory_type of prediction p's mode (float64), as `forecasting_core`'s numpy."""
     vx = (traj[p, mode, 0, 0] - px) / 0.5
     vy = (traj[p, mode, 0, 1] - py) / 0.5
@@ -277,15 +280,15 @@ def _pred_profile(traj, p, mode, px, py, threshold):
     ly = py + 3.0 * vy
     fx = traj[p, mode, traj.shape[2] - 1, 0]
     fy = traj[p, mode, traj.shape[2] - 1, 1]
-    if norm2_scalar(fx - px, fy - py) < threshold:
+    if norm2_scalar(fx - px, fy - py, fused) < threshold:
         return 0
-    if norm2_scalar(fx - lx, fy - ly) < threshold:
+    if norm2_scalar(fx - lx, fy - ly, fused) < threshold:
         return 1
     return 2
 
 
 @numba.njit(cache=True)
-def _gather(xy, traj, scores, cls, frame, ego_xy, evaluated, max_range, av2, scalar, speed):
+def _gather(xy, traj, scores, cls, frame, ego_xy, evaluated, max_range, av2, scalar, speed, fused):
     """The forecasts of scored frames in range of their frame's ego, in list order: (Q,) their
     rows, classes, top-scored modes and false-positive cohorts (the profile of the top mode)."""
     num_all, num_k, num_steps = traj.shape[0], traj.shape[1], traj.shape[2]
@@ -293,7 +296,7 @@ def _gather(xy, traj, scores, cls, frame, ego_xy, evaluated, max_range, av2, sca
     num_p = 0
     for i in range(num_all):
         f = frame[i]
-        if evaluated[f] and norm2_scalar(xy[i, 0] - ego_xy[f, 0], xy[i, 1] - ego_xy[f, 1]) < max_range:
+        if evaluated[f] and norm2_scalar(xy[i, 0] - ego_xy[f, 0], xy[i, 1] - ego_xy[f, 1], fused) < max_range:
             sel[num_p] = i
             num_p += 1
     p_cls = np.empty(num_p, dtype=np.int64)
@@ -309,7 +312,7 @@ def _gather(xy, traj, scores, cls, frame, ego_xy, evaluated, max_range, av2, sca
                 best = k
         top_mode[q] = best
         threshold = 1 + scalar[tol] * speed[cls[i]]
-        fp_prof[q] = _pred_profile(traj, i, best, xy[i, 0], xy[i, 1], threshold)
+        fp_prof[q] = _pred_profile(traj, i, best, xy[i, 0], xy[i, 1], threshold, fused)
     return sel[:num_p], p_cls, top_mode, fp_prof
 
 
@@ -350,7 +353,7 @@ def _modes(scores, sel, top_mode, top_k, av2):
 
 
 @numba.njit(cache=True)
-def _edges(xy, frame, sel, p_cls, g_start, g_cls, g_xy, max_dist):
+def _edges(xy, frame, sel, p_cls, g_start, g_cls, g_xy, max_dist, fused):
     """The candidate pairs (same frame and class, closer than max_dist) of each forecast, nearest
     first, ties by ground-truth index: edge_start (Q + 1,), eg (E,) int64, ed (E,) float64
     distances; the ground truth of frame f is g_start[f]..g_start[f + 1]."""
@@ -368,7 +371,7 @@ def _edges(xy, frame, sel, p_cls, g_start, g_cls, g_xy, max_dist):
         for g in range(g_start[frame[i]], g_start[frame[i] + 1]):
             if g_cls[g] != p_cls[q]:
                 continue
-            d = norm2_scalar(g_xy[g, 0] - xy[i, 0], g_xy[g, 1] - xy[i, 1])
+            d = norm2_scalar(g_xy[g, 0] - xy[i, 0], g_xy[g, 1] - xy[i, 1], fused)
             if not d < max_dist:
                 continue
             b = num_e
@@ -384,7 +387,7 @@ def _edges(xy, frame, sel, p_cls, g_start, g_cls, g_xy, max_dist):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _frame_pair_errors(traj, sel, modes, edge_start, eg, g_future, g_num_future, best_of):
+def _frame_pair_errors(traj, sel, modes, edge_start, eg, g_future, g_num_future, best_of, fused):
     """`pair_errors` of the edges, the distances as `forecasting_core._pair_errors` takes them."""
     num_e, num_kc, num_steps = eg.size, modes.shape[1], traj.shape[2]
     err = np.empty((num_e, num_kc, num_steps))
@@ -398,7 +401,7 @@ def _frame_pair_errors(traj, sel, modes, edge_start, eg, g_future, g_num_future,
                 m = modes[q, k]
                 for s in range(num_steps):
                     dx = g_future[g, s, 0] - traj[i, m, s, 0]
-                    err[e, k, s] = norm2_scalar(dx, g_future[g, s, 1] - traj[i, m, s, 1])
+                    err[e, k, s] = norm2_scalar(dx, g_future[g, s, 1] - traj[i, m, s, 1], fused)
     return pair_errors(err, e_num_future, np.ones((num_e, num_kc), dtype=np.bool_), best_of)
 
 
@@ -429,6 +432,7 @@ def frame_cells(
     max_displacement,
     num_profiles,
     num_classes,
+    fused,
 ):
     """Every cell of the metric, from forecasts and their scored ground truth: the gathering,
     candidate pairs and pair errors of `forecasting_core` as loops, then `score_cells`.
@@ -442,17 +446,18 @@ def frame_cells(
             scored ground truth.
         top_k: 1, or the best of top_k modes; av2: the official modes 0..4 for top_k 5 and the
             official ties (else the top_k best-scored modes and ties to the earlier forecast).
+        fused: the form of `norm2_scalar` that equals numpy's on this machine.
 
     Returns:
         As `score_cells`.
     """
     sel, p_cls, top_mode, fp_prof = _gather(
-        xy, traj, scores, cls, frame, ego_xy, evaluated, max_range, av2, scalar, speed
+        xy, traj, scores, cls, frame, ego_xy, evaluated, max_range, av2, scalar, speed, fused
     )
     order = _priority(p_cls, det[sel], av2)
     modes = _modes(scores, sel, top_mode, top_k, av2)
-    edge_start, eg, ed = _edges(xy, frame, sel, p_cls, g_start, g_cls, g_xy, thresholds[thresholds.size - 1])
-    e_ade, e_fde = _frame_pair_errors(traj, sel, modes, edge_start, eg, g_future, g_num_future, top_k != 1)
+    edge_start, eg, ed = _edges(xy, frame, sel, p_cls, g_start, g_cls, g_xy, thresholds[thresholds.size - 1], fused)
+    e_ade, e_fde = _frame_pair_errors(traj, sel, modes, edge_start, eg, g_future, g_num_future, top_k != 1, fused)
     return score_cells(
         order,
         p_cls,
