@@ -50,11 +50,14 @@ def test_compiled_wrap_is_the_numpy_rule_bit_for_bit():
 
 
 def test_compiled_frame_transforms_are_numpys_matmul():
-    """Within one ulp anywhere; bit for bit where numpy's matmul uses FMA (BLAS on a current CPU),
-    which the probe below detects."""
+    """Within a rounding of the terms anywhere; bit for bit where numpy's matmul uses FMA (BLAS on a
+    current CPU), which is probed per case: numpy 2.4.6 fuses a matrix of points but not one point."""
     rng = np.random.default_rng(5)
     probe, r = rng.normal(0, 50, (1000, 2)), G.rotation_2d(0.7)
-    fused = (probe @ r != probe[:, :1] * r[0] + probe[:, 1:] * r[1]).any()  # numpy's matmul is not x*a + y*b
+
+    def fused(a, m, out):  # numpy's product differs from x*a + y*b rounded twice: it used FMA
+        return bool((out != a[..., :1] * m[0] + a[..., 1:] * m[1]).any())
+
     for shape in [(2,), (0, 2), (5, 2), (80, 21, 2), (55, 6, 2), (7, 5, 6, 2)]:
         for dtype in (np.float64, np.float32):
             ego, yaw = rng.normal(0, 300, 2), float(rng.uniform(-4, 4))
@@ -64,10 +67,13 @@ def test_compiled_frame_transforms_are_numpys_matmul():
             ref_local = (xy - ego) @ G.rotation_2d(yaw)
             ref_back = local @ G.rotation_2d(yaw).T + ego
             assert local.shape == shape and local.dtype == ref_local.dtype == np.float64
-            np.testing.assert_array_max_ulp(local, ref_local, maxulp=1)
-            np.testing.assert_array_max_ulp(back, ref_back, maxulp=1)
-            if fused:
+            # Fused or not, each output is within a rounding or two of the terms' magnitudes.
+            eps, rot = np.finfo(np.float64).eps, np.abs(G.rotation_2d(yaw))
+            assert np.all(np.abs(local - ref_local) <= 2 * eps * (np.abs(xy - ego) @ rot))
+            assert np.all(np.abs(back - ref_back) <= 2 * eps * (np.abs(local) @ rot.T + np.abs(ego)))
+            if fused(probe, r, probe @ r) and fused(xy - ego, G.rotation_2d(yaw), ref_local):
                 np.testing.assert_array_equal(local, ref_local)
+            if fused(probe, r, probe @ r) and fused(local, G.rotation_2d(yaw).T, local @ G.rotation_2d(yaw).T):
                 np.testing.assert_array_equal(back, ref_back)
     # numpy's own expression where the compiled one does not apply: a float32 pose, a batch of poses
     xy32, ego32 = rng.normal(0, 9, (4, 2)).astype(np.float32), np.float32([1.0, 2.0])
