@@ -53,7 +53,6 @@ def test_compiled_frame_transforms_are_numpys_matmul():
     """Within a rounding of the terms anywhere; bit for bit where numpy's matmul uses FMA (BLAS on a
     current CPU), which is probed per case: numpy 2.4.6 fuses a matrix of points but not one point."""
     rng = np.random.default_rng(5)
-    probe, r = rng.normal(0, 50, (1000, 2)), G.rotation_2d(0.7)
 
     def fused(a, m, out):  # numpy's product differs from x*a + y*b rounded twice: it used FMA
         return bool((out != a[..., :1] * m[0] + a[..., 1:] * m[1]).any())
@@ -71,9 +70,9 @@ def test_compiled_frame_transforms_are_numpys_matmul():
             eps, rot = np.finfo(np.float64).eps, np.abs(G.rotation_2d(yaw))
             assert np.all(np.abs(local - ref_local) <= 2 * eps * (np.abs(xy - ego) @ rot))
             assert np.all(np.abs(back - ref_back) <= 2 * eps * (np.abs(local) @ rot.T + np.abs(ego)))
-            if fused(probe, r, probe @ r) and fused(xy - ego, G.rotation_2d(yaw), ref_local):
+            if fused(xy - ego, G.rotation_2d(yaw), ref_local):
                 np.testing.assert_array_equal(local, ref_local)
-            if fused(probe, r, probe @ r) and fused(local, G.rotation_2d(yaw).T, local @ G.rotation_2d(yaw).T):
+            if fused(local, G.rotation_2d(yaw).T, local @ G.rotation_2d(yaw).T):
                 np.testing.assert_array_equal(back, ref_back)
     # numpy's own expression where the compiled one does not apply: a float32 pose, a batch of poses
     xy32, ego32 = rng.normal(0, 9, (4, 2)).astype(np.float32), np.float32([1.0, 2.0])
