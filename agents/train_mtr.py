@@ -6,9 +6,9 @@
 3. Evaluate on synthetic:val against ConstantVelocityForecaster with `v4c_env.evaluation`, on the same
    episodes (pooled into one protocol figure), with and without the static-mode post-processing.
 
-    python agents/train_mtr.py --out-dir runs/mtr                      # the default: CPU size, 5,208 steps, ~1 s each
-    python agents/train_mtr.py --out-dir runs/mtr --resume             # continues from runs/mtr/last.pt
-    torchrun --nproc-per-node 2 agents/train_mtr.py --out-dir runs/ddp  # data-parallel (gloo on CPU, NCCL on GPUs)
+    python agents/train_mtr.py --out-dir runs/mtr           # the default: CPU size, 2 threads, 5,208 steps, 27-35 min
+    python agents/train_mtr.py --out-dir runs/mtr --resume  # continues from runs/mtr/last.pt
+    torchrun --nproc-per-node 2 agents/train_mtr.py --out-dir runs/ddp --threads 1  # data-parallel (gloo, NCCL)
 
 The frames of each stage are rolled out once and cached on disk (`--cache-dir`, `agents/mtr/cache.py`);
 training makes many passes over them. `last.pt` (with the optimizer) is written atomically after every
@@ -109,7 +109,13 @@ class Args:
     resume: bool = field(default=False, metadata=_help("continue from out_dir/last.pt (same arguments but epochs)"))
     overwrite: bool = field(default=False, metadata=_help("replace the run that out_dir holds (its files are deleted)"))
     progress: bool = field(default=False, metadata=_help("tqdm progress bars on stderr"))
-    threads: int = field(default=1, metadata=_help("torch threads (1: deterministic and polite on a shared machine)"))
+    threads: int = field(
+        default=2,
+        metadata=_help(
+            "torch threads per process (2: the two cores the default is sized for; the same threads give the "
+            "same weights, other counts round differently; under torchrun on 2 cores give 1)"
+        ),
+    )
 
     def __post_init__(self):
         def integer(name, low):

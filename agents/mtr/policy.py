@@ -12,11 +12,11 @@ a wrapper of any forecaster (`v4c_env.forecasters.StaticModePostprocess`).
 
 Training is deterministic for a seed (weights drawn from a generator seeded with it, batches shuffled and
 agents sampled by generators keyed on (seed, phase, epoch or step), no dropout), so an interrupted run
-that resumes from a checkpoint reaches the same weights as one that did not stop (on one thread). The
-learning rate warms up linearly over the first WARMUP_FRACTION of a phase's steps, then decays along a
-cosine to FINAL_LR_FRACTION of `lr`. Under `torch.distributed` (torchrun) every process takes its share
-of each batch's frames and the gradients are averaged across processes before each step (data-parallel
-training with the same global batch).
+that resumes from a checkpoint reaches the same weights as one that did not stop (at the same torch
+thread count; another count rounds differently). The learning rate warms up linearly over the first
+WARMUP_FRACTION of a phase's steps, then decays along a cosine to FINAL_LR_FRACTION of `lr`. Under
+`torch.distributed` (torchrun) every process takes its share of each batch's frames and the gradients
+are averaged across processes before each step (data-parallel training with the same global batch).
 
 Checkpoints (version 2) hold {"checksum", "content"}: the checksum is a SHA-256 over every tensor and
 value of the content, and `load` checks it and that every tensor is finite before building anything.
@@ -24,6 +24,7 @@ value of the content, and `load` checks it and that every tensor is finite befor
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -108,6 +109,29 @@ def _distributed() -> tuple[int, int]:
     if dist.is_available() and dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
+
+
+@contextlib.contextmanager
+def _deterministic_kernels(device: torch.device):
+    """torch's deterministic kernels on the CPU while the block runs, the caller's setting after it.
+
+    The backward of indexing accumulates with `index_put_`, whose CPU kernel adds with atomics across
+    threads: on 2 threads every run summed in another order and trained other weights. The sorted
+    kernel torch uses instead costs nothing measurable here. Elsewhere (CUDA) training is not promised
+    to be deterministic, and the setting would make some kernels fail.
+    """
+    if device.type != "cpu":
+        yield
+        return
+    before, warn_only = (
+        torch.are_deterministic_algorithms_enabled(),
+        torch.is_deterministic_algorithms_warn_only_enabled(),
+    )
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before, warn_only=warn_only)
 
 
 class MTRPolicy:
@@ -266,7 +290,7 @@ class MTRPolicy:
             return []  # nothing to run: the optimizer (and its phase) stay as they are
         if self._phase != phase or self._optimizer is None:  # built only when an epoch will run
             self._phase = phase
-            self._optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+            self._optimizer = self._new_optimizer()
         rank, world = _distributed()
         per_epoch = math.ceil(len(frames) / batch_size)
         total = epochs * per_epoch
@@ -288,7 +312,8 @@ class MTRPolicy:
             for start in range(0, len(frames), batch_size):
                 batch = [frames[i] for i in order[start : start + batch_size]]
                 lr = learning_rate(self.steps[phase], total, self.lr)
-                parts = self._train_step(batch[rank::world], lr, max_agents, phase, epoch)
+                with _deterministic_kernels(self.device):
+                    parts = self._train_step(batch[rank::world], lr, max_agents, phase, epoch)
                 self.steps[phase] += 1
                 bar.update(1)
                 if parts is None:
@@ -310,6 +335,10 @@ class MTRPolicy:
                 callback(self, phase, epoch + 1, metrics)
         bar.close()
         return history
+
+    def _new_optimizer(self) -> torch.optim.AdamW:
+        # fused: one kernel over all parameters, about 10 % of a CPU training step saved (AdamW's math)
+        return torch.optim.AdamW(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay, fused=True)
 
     def _check_learn(self, frames, epochs, phase, batch_size, max_agents) -> None:
         if phase not in PHASES:
@@ -516,9 +545,7 @@ class MTRPolicy:
             policy.metadata = dict(content["metadata"])
             if content["phase"] is not None:
                 policy._phase = content["phase"]
-                policy._optimizer = torch.optim.AdamW(
-                    policy.model.parameters(), lr=policy.lr, weight_decay=policy.weight_decay
-                )
+                policy._optimizer = policy._new_optimizer()
                 policy._optimizer.load_state_dict(content["optimizer"])
         except (KeyError, TypeError, ValueError, RuntimeError) as error:
             raise ValueError(f"{path}: bad MTRPolicy checkpoint state: {type(error).__name__}: {error}") from None

@@ -185,9 +185,12 @@ def test_max_agents_samples_moving_and_static_agents(frames):
     assert some.sum() == 6 and not (some & ~full).any()
 
 
-def test_resume_continues_training_to_the_same_weights(frames, tmp_path):
+@pytest.mark.parametrize("threads", [1, 2])  # 2: train_mtr's default
+def test_resume_continues_training_to_the_same_weights(frames, tmp_path, threads):
+    torch.set_num_threads(threads)  # the autouse fixture restores the count
     straight = MTRPolicy(TINY, seed=3)
     straight.learn(frames, epochs=2, batch_size=2, log=None)
+    assert not torch.are_deterministic_algorithms_enabled()  # learn gives the caller's setting back
     interrupted = MTRPolicy(TINY, seed=3)
 
     class Killed(Exception):

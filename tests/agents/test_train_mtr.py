@@ -201,6 +201,8 @@ def test_data_parallel_run_with_two_processes(tmp_path):
         "0",
         "--batch-size",
         "4",
+        "--threads",
+        "1",  # one per process: the two processes fill the two cores
         "--out-dir",
         str(out),
     ]

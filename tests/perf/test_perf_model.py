@@ -31,6 +31,7 @@ def test_perf_model_reports_every_figure(scenes):
     assert 0 < result["inference"]["ms_per_step"] <= result["inference"]["ms_per_step_median"]
     t = result["training"]
     assert t["frames"] == 8 and t["steps"] == math.ceil(8 / t["batch_size"]) and t["samples_per_s"] > 0
+    assert t["default_threads"] == 2 and t["default_threads_seconds_per_step"] > 0
     assert policy.steps["pretrain"] == 0  # the measured model was not trained
     table = perf_model.format_table(result)
     assert "parameters" in table and "ms/step" in table and "samples (frames)/s" in table

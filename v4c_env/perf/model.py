@@ -5,10 +5,12 @@ observation with 128 live tracks and the map, the env's default `max_tracks`: sl
 scene's own tracks are filled with copies of them moved a few metres, so every slot is decoded); and
 training samples (frames) per second of one pass over rollout frames at the training script's default
 batch size and decoded-agent cap, with a fresh model of the same configuration (the shipped weights
-stay untouched).
+stay untouched; its intention points are fitted and one step is run before the clock starts).
 
-One thread (`torch.set_num_threads(1)`), wall clock, best of several predict calls (a shared
-machine's other load only ever slows a call down). `v4c_env` does not import `agents` statically:
+Inference and the first training pass run on one thread (`torch.set_num_threads(1)`); a second pass
+runs on the training script's default threads (`--threads`, 2), the rate the default recipe trains
+at. Wall clock, best of several predict calls (a shared machine's other load only ever slows a call
+down). `v4c_env` does not import `agents` statically:
 the model comes through the forecaster registry, its training helpers through importlib.
 """
 
@@ -62,7 +64,8 @@ def run(quick: bool = False, forecaster=None, tracks: int = TRACKS, scenes="synt
     Returns:
         dict: `parameters`, `config`, `inference` {tracks, ms_per_step (best), ms_per_step_median,
         calls}, `training` {frames, batch_size, max_agents, samples_per_s, agents_per_step, seconds},
-        `machine`, `torch`, `threads`.
+        `machine`, `torch`, `threads` (of inference). `training` also holds `seconds_per_step`, and
+        `default_threads` with its `default_threads_samples_per_s` / `_seconds_per_step`.
     """
     import torch
 
@@ -82,10 +85,19 @@ def run(quick: bool = False, forecaster=None, tracks: int = TRACKS, scenes="synt
         defaults = importlib.import_module("agents.train_mtr").Args()
         frames = _training_frames(1, scenes)[: 8 if quick else 32]
         fresh = type(policy)(policy.config, seed=0)
-        t = time.perf_counter()
-        fresh.learn(frames, epochs=1, batch_size=defaults.batch_size, max_agents=defaults.max_agents or None, log=None)
-        seconds = time.perf_counter() - t
-        steps = fresh.steps["pretrain"]
+        fit = dict(batch_size=defaults.batch_size, max_agents=defaults.max_agents or None, log=None)
+        fresh.learn(frames, epochs=0, **fit)  # fits the intention points, untimed
+        # one untimed step first: the first step of a process pays torch's one-off set-up (2.9 s against
+        # 0.4 s on one thread), which the pass timed first would otherwise carry alone
+        fresh.learn(frames[: defaults.batch_size], epochs=1, **fit)
+        passes, steps = [], 0
+        for epoch, n in enumerate((1, defaults.threads), start=2):  # one pass (epoch) on each
+            torch.set_num_threads(n)
+            before = fresh.steps["pretrain"]
+            t = time.perf_counter()
+            fresh.learn(frames, epochs=epoch, **fit)
+            passes.append(time.perf_counter() - t)
+            steps = fresh.steps["pretrain"] - before
     finally:
         torch.set_num_threads(threads)
     return {
@@ -104,8 +116,12 @@ def run(quick: bool = False, forecaster=None, tracks: int = TRACKS, scenes="synt
             "batch_size": defaults.batch_size,
             "max_agents": defaults.max_agents,
             "steps": steps,
-            "samples_per_s": len(frames) / seconds,
-            "seconds": seconds,
+            "samples_per_s": len(frames) / passes[0],
+            "seconds_per_step": passes[0] / steps,
+            "seconds": passes[0],
+            "default_threads": defaults.threads,
+            "default_threads_samples_per_s": len(frames) / passes[1],
+            "default_threads_seconds_per_step": passes[1] / steps,
         },
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "torch": torch.__version__,
@@ -122,6 +138,8 @@ def format_table(result: dict) -> str:
         f"  inference  {i['tracks']} tracks: {i['ms_per_step']:.1f} ms/step best, {i['ms_per_step_median']:.1f} ms "
         f"median of {i['calls']}",
         f"  training   {t['samples_per_s']:.2f} samples (frames)/s at batch {t['batch_size']}, max {t['max_agents']} "
-        f"agents/step ({t['frames']} frames, {t['steps']} steps, {t['seconds']:.1f} s)",
+        f"agents/step ({t['frames']} frames, {t['steps']} steps, {t['seconds_per_step']:.2f} s/step)",
+        f"  training   {t['default_threads_samples_per_s']:.2f} samples (frames)/s on {t['default_threads']} threads "
+        f"(train_mtr's default), {t['default_threads_seconds_per_step']:.2f} s/step",
     ]
     return "\n".join(rows)

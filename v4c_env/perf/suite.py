@@ -125,7 +125,13 @@ def _model_rows(r: dict) -> list[tuple]:
     i, t = r["inference"], r["training"]
     return [
         (f"MTR inference, {i['tracks']} tracks", f"{i['ms_per_step']:.1f} ms/step", f"{r['parameters']:,} params", ""),
-        ("MTR training", f"{t['samples_per_s']:.2f} samples/s", f"batch {t['batch_size']}", ""),
+        ("MTR training, 1 thread", f"{t['samples_per_s']:.2f} samples/s", f"batch {t['batch_size']}", ""),
+        (
+            f"MTR training, {t['default_threads']} threads",
+            f"{t['default_threads_seconds_per_step']:.2f} s/step",
+            f"1 thread {t['seconds_per_step']:.2f} s/step",
+            f"{t['seconds_per_step'] / t['default_threads_seconds_per_step']:.2f}x",
+        ),
     ]
 
 
