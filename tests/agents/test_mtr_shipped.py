@@ -73,3 +73,18 @@ def test_every_ablation_checkpoint_loads(name):
     assert phases == (
         {"pretrain"} if name == "pretrained" else {"finetune"} if name == "no_pretraining" else {"pretrain", "finetune"}
     )
+
+
+@pytest.mark.parametrize("name", [n for n in shipped.ABLATIONS if n != "pretrained"])
+def test_each_ablation_is_the_shipped_recipe_with_one_change(name):
+    """The ablation set compares like with like: each file is the shipped `mtr`'s finetuning with only
+    its matching strategy changed, or (`no_pretraining`) without the `--init-from` pretraining."""
+    fine = shipped.finetuned().metadata["args"]
+    args = shipped.ablation(name).metadata["args"]
+    ignored = WHERE + ("resume", "overwrite", "eval_episodes")  # how the run went, not what it trained
+    changed = ("init_from",) if name == "no_pretraining" else ("strategy",)
+    assert _without(args, ignored + changed) == _without(fine, ignored + changed)
+    if name == "no_pretraining":
+        assert args["init_from"] == "" and args["pretrain_epochs"] == 0
+    else:
+        assert args["strategy"] == name and args["init_from"] == fine["init_from"]
