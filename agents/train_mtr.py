@@ -6,7 +6,7 @@
 3. Evaluate on synthetic:val against ConstantVelocityForecaster with `v4c_env.evaluation`, on the same
    episodes (pooled into one protocol figure), with and without the static-mode post-processing.
 
-    python agents/train_mtr.py --out-dir runs/mtr           # the default: CPU size, 2 threads, 5,208 steps, 27-35 min
+    python agents/train_mtr.py --out-dir runs/mtr           # the default: CPU size, 2 threads, 5,208 steps, 18-35 min
     python agents/train_mtr.py --out-dir runs/mtr --resume  # continues from runs/mtr/last.pt
     torchrun --nproc-per-node 2 agents/train_mtr.py --out-dir runs/ddp --threads 1  # data-parallel (gloo, NCCL)
 

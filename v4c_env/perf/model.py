@@ -10,8 +10,8 @@ stay untouched; its intention points are fitted and one step is run before the c
 Inference and the first training pass run on one thread (`torch.set_num_threads(1)`); a second pass
 runs on the training script's default threads (`--threads`, 2), the rate the default recipe trains
 at. Wall clock, best of several predict calls (a shared machine's other load only ever slows a call
-down). `v4c_env` does not import `agents` statically:
-the model comes through the forecaster registry, its training helpers through importlib.
+down). `v4c_env` does not import `agents` statically: the model comes through the forecaster
+registry, its training helpers through importlib.
 """
 
 from __future__ import annotations
@@ -63,9 +63,9 @@ def run(quick: bool = False, forecaster=None, tracks: int = TRACKS, scenes="synt
 
     Returns:
         dict: `parameters`, `config`, `inference` {tracks, ms_per_step (best), ms_per_step_median,
-        calls}, `training` {frames, batch_size, max_agents, samples_per_s, agents_per_step, seconds},
-        `machine`, `torch`, `threads` (of inference). `training` also holds `seconds_per_step`, and
-        `default_threads` with its `default_threads_samples_per_s` / `_seconds_per_step`.
+        calls}, `training` {frames, batch_size, max_agents, steps (per pass), samples_per_s,
+        seconds_per_step, seconds (the one-thread pass), default_threads, default_threads_samples_per_s,
+        default_threads_seconds_per_step}, `machine`, `torch`, `threads` (of inference).
     """
     import torch
 
